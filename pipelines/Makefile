@@ -1,0 +1,41 @@
+# rawtool pipelines. From the repository root: `make -C pipelines demo` or `make -C pipelines test`.
+#
+# `setup` makes a local virtual environment (.venv) from the project's own files. It is made
+# with --system-site-packages so that a torch you already have (a CUDA build, say) is kept;
+# only when no torch imports does it install the CPU build $(TORCH).
+
+ROOT   := $(abspath $(dir $(lastword $(MAKEFILE_LIST)))..)
+VENV   := $(ROOT)/.venv
+PY     := $(VENV)/bin/python
+RAWTOOL := $(VENV)/bin/rawtool
+TORCH  ?= torch==2.13.0
+TORCH_PIP_ARGS ?=
+SCENES ?= $(ROOT)/scenes
+DEMO   := $(SCENES)/demo
+
+.PHONY: setup demo test bench clean-demo
+
+$(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
+	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install $(TORCH_PIP_ARGS) "$(TORCH)"
+	$(PY) -m pip install -e "$(ROOT)[dev]"
+	touch $@
+
+setup: $(VENV)/.installed
+
+## The main job on the embedded synthetic scene; grows as stages land.
+demo: setup
+	$(RAWTOOL) synth $(DEMO) --preset demo --force
+	$(RAWTOOL) ingest $(DEMO)
+	$(RAWTOOL) tonemap $(DEMO)
+	$(RAWTOOL) status $(DEMO)
+
+## The test suite (CI runs exactly this).
+test: setup
+	cd $(ROOT) && $(PY) -m pytest -q tests
+
+bench: setup
+	cd $(ROOT) && $(PY) benchmarks/tonemap_speed.py
+
+clean-demo:
+	rm -rf $(DEMO)

@@ -1,0 +1,163 @@
+"""The `rawtool` command line: one thin command per stage (parse, call the stage, summarise)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from rawtool.errors import RawtoolError
+from rawtool.scene import Scene
+
+
+class RawtoolGroup(click.Group):
+    """Turns expected failures into one line on stderr and exit code 2; Ctrl-C into 130."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except RawtoolError as e:
+            click.echo(f"rawtool: error: {e.message}", err=True)
+            sys.exit(e.exit_code)
+        except KeyboardInterrupt:
+            click.echo("rawtool: interrupted; the previous state of the scene is intact", err=True)
+            sys.exit(130)
+
+
+scene_arg = click.argument("scene", type=click.Path(file_okay=False, path_type=Path))
+quiet_opt = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
+
+
+def summarise(manifest: dict) -> None:
+    """Print a stage's decisions and key figures."""
+    click.echo(f"{manifest['stage']}: done in {manifest['timings'].get('total_s', 0):.1f} s")
+    for name, d in manifest["decisions"].items():
+        click.echo(f"  {name}: {d['why']}")
+    figures = ", ".join(f"{k}={_fmt(v)}" for k, v in manifest["figures"].items())
+    if figures:
+        click.echo(f"  {figures}")
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(map(_fmt, v)) + "]"
+    return str(v)
+
+
+@click.group(cls=RawtoolGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="rawtool")
+def main():
+    """rawtool: noisy camera raw bursts → HDR 3D scenes (RawNeRF).
+
+    Each command runs one stage on a scene folder and writes its artifacts and a
+    manifest.json into SCENE/<stage>/. `rawtool status SCENE` shows what is done.
+    """
+
+
+@main.command()
+@scene_arg
+@click.option("--preset", default="demo", show_default=True,
+              help="demo (small, clean), dark (dark, noisy, two shutter speeds, emitters) or 360.")
+@click.option("--views", type=int, help="Number of views.")
+@click.option("--width", type=int, help="Image width in pixels.")
+@click.option("--height", type=int, help="Image height in pixels.")
+@click.option("--layout", type=click.Choice(["forward", "360"]), help="Forward-facing or 360° cameras.")
+@click.option("--shutter", "shutters", type=float, multiple=True,
+              help="Shutter time in seconds; repeat for a multi-exposure scene.")
+@click.option("--iso", type=float, help="ISO (sets shot and read noise).")
+@click.option("--brightness", type=float, help="Normalised raw value of a white surface at the longest shutter.")
+@click.option("--emitters", type=int, help="Small emitters 100-1000× brighter than the diffuse surfaces.")
+@click.option("--cfa", type=click.Choice(["RGGB", "BGGR", "GRBG", "GBRG"]), help="Bayer pattern.")
+@click.option("--hot-pixels", type=int, help="Number of stuck-at-white pixels per frame.")
+@click.option("--saturated-row/--no-saturated-row", default=None, help="Saturate the first row (as iPhone raws).")
+@click.option("--miscalibration", type=float, nargs=3,
+              help="Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75.")
+@click.option("--seed", type=int, help="Random seed (geometry, textures, cameras, noise).")
+@click.option("--force", is_flag=True, help="Replace raw/ and images/ if the folder has them.")
+@quiet_opt
+def synth(scene, preset, views, width, height, layout, shutters, iso, brightness, emitters, cfa,
+          hot_pixels, saturated_row, miscalibration, seed, force, quiet):
+    """Make a synthetic raw scene with ground truth in SCENE."""
+    from rawtool.stages import synth as stage
+
+    cfg = stage.config_for(
+        preset, views=views, width=width, height=height, layout=layout,
+        shutters=list(shutters) or None, iso=iso, brightness=brightness, emitters=emitters, cfa=cfa,
+        hot_pixels=hot_pixels, saturated_row=saturated_row,
+        miscalibration=list(miscalibration) if miscalibration else None, seed=seed,
+    )
+    summarise(stage.run(Scene(scene), cfg, force=force, progress=not quiet))
+
+
+@main.command()
+@scene_arg
+@click.option("--bin", "bin2x2", is_flag=True, help="Downsample 2× by 2×2 Bayer-block binning.")
+@click.option("--exposure-time", type=float,
+              help="Shutter time in seconds for frames whose EXIF has none.")
+@quiet_opt
+def ingest(scene, bin2x2, exposure_time, quiet):
+    """Read SCENE/raw/*.dng into normalised Bayer data + metadata."""
+    from rawtool.stages import ingest as stage
+
+    summarise(stage.run(Scene(scene), bin2x2=bin2x2, exposure_time=exposure_time, progress=not quiet))
+
+
+@main.command()
+@click.argument("source", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path),
+              help="Output PNG (for a DNG or EXR SOURCE).")
+@click.option("--frames", help="Comma-separated frame names (for a scene SOURCE; default all).")
+@click.option("--curve", type=click.Choice(["srgb", "reinhard", "log"]), default="srgb", show_default=True,
+              help="srgb: §4.3 steps 7-9; reinhard / log: HDR curves on the step-6 output.")
+@click.option("--percentile", type=float, default=97.0, show_default=True,
+              help="Exposure: this percentile of the linear image maps to white (eq. 25).")
+@click.option("--exposure", type=float, help="Exposure: this linear value maps to white (overrides --percentile).")
+@click.option("--ev", type=float, default=0.0, show_default=True, help="Exposure compensation in stops.")
+@click.option("--white", type=float, help="HDR curves: the exposure-normalised value mapped to white (default max).")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="8", show_default=True, help="PNG bit depth.")
+@click.option("--linear-out", help="Also write the colour-corrected linear image (step 6) as EXR: "
+              "a file path for a file SOURCE; any value for a scene (EXRs beside the PNGs).")
+@quiet_opt
+def tonemap(source, output, frames, curve, percentile, exposure, ev, white, bits, linear_out, quiet):
+    """Postprocess a DNG file, a linear EXR, or an ingested SCENE to PNG."""
+    from rawtool.stages import tonemap as stage
+
+    opts = stage.TonemapOptions(curve, percentile, exposure, ev, white, int(bits))
+    if source.is_dir():
+        names = [f.strip() for f in frames.split(",")] if frames else None
+        summarise(stage.run_scene(Scene(source), opts, names, linear_out=bool(linear_out), progress=not quiet))
+        return
+    if output is None:
+        raise RawtoolError(f"{source}: a file needs an output; pass -o OUT.png")
+    info = stage.run_file(source, output, opts, Path(linear_out) if linear_out else None)
+    click.echo(f"{info['output']}: {info['kind']}, white at {info['exposure']:.4g}")
+
+
+@main.command()
+@scene_arg
+@click.option("--json", "as_json", is_flag=True, help="Print every stage's state and manifest as JSON.")
+def status(scene, as_json):
+    """Show each stage of SCENE: done / stale / missing, with time and key figures."""
+    sc = Scene(scene)
+    if not sc.root.is_dir():
+        raise RawtoolError(f"{scene}: no such scene folder")
+    st = sc.status()
+    if as_json:
+        click.echo(json.dumps({"scene": str(sc.root), "stages": st}, indent=2))
+        return
+    for name, s in st.items():
+        m = s["manifest"]
+        line = f"{name:<8} {s['state']:<8}"
+        if m:
+            figures = ", ".join(f"{k}={_fmt(v)}" for k, v in list(m["figures"].items())[:5])
+            line += f" {m['finished']}  {m['timings'].get('total_s', 0):7.1f} s  {figures}"
+        else:
+            line += f" run `rawtool {name} {scene}`" if name != "synth" else ""
+        click.echo(line.rstrip())
+        for r in s["reasons"]:
+            click.echo(f"{'':17}{r}")
+

@@ -1,0 +1,1 @@
+"""Pure numerics on arrays (no files): CFA and demosaicing, colour, tonemapping, noise."""

@@ -1,0 +1,138 @@
+"""Colour filter arrays: patterns, Bayer masks, bilinear demosaicing, 2×2 Bayer-block binning.
+
+Conventions: a Bayer mosaic is an H×W float32 array; a CFA pattern is a 2×2 int array of
+channel indices (0 = R, 1 = G, 2 = B) giving the colour of pixel (y, x) as
+`pattern[y % 2, x % 2]`, relative to the first visible pixel. Images are H×W×3.
+"""
+
+import numpy as np
+import torch
+
+CFA_PATTERNS = {
+    "RGGB": ((0, 1), (1, 2)),
+    "BGGR": ((2, 1), (1, 0)),
+    "GRBG": ((1, 0), (2, 1)),
+    "GBRG": ((1, 2), (0, 1)),
+}
+
+
+def parse_cfa(name: str) -> np.ndarray:
+    """The 2×2 channel-index array of a pattern name such as 'RGGB'."""
+    key = name.upper()
+    if key not in CFA_PATTERNS:
+        raise ValueError(f"unknown CFA pattern {name!r}; expected one of {', '.join(CFA_PATTERNS)}")
+    return np.array(CFA_PATTERNS[key], dtype=np.int64)
+
+
+def cfa_name(pattern) -> str:
+    """The name ('RGGB', …) of a 2×2 channel-index array."""
+    flat = tuple(int(c) for c in np.asarray(pattern).ravel())
+    return "".join("RGB"[c] for c in flat)
+
+
+def bayer_mask(pattern, height: int, width: int) -> np.ndarray:
+    """One-hot H×W×3 bool mask of the channel each pixel measured (the Bayer mask of §6.2)."""
+    pattern = np.asarray(pattern)
+    chan = np.tile(pattern, ((height + 1) // 2, (width + 1) // 2))[:height, :width]
+    return chan[..., None] == np.arange(3)
+
+
+def _neighbours(pattern, py: int, px: int, c: int) -> list[tuple[int, int]]:
+    """Offsets of the neighbours of CFA position (py, px) that measured channel c.
+
+    Bilinear demosaicing averages the 4-connected neighbours of that colour when there are
+    any (green at red/blue sites, red/blue at green sites) and the diagonal ones otherwise.
+    """
+    cross = [(-1, 0), (1, 0), (0, -1), (0, 1)]
+    diag = [(-1, -1), (-1, 1), (1, -1), (1, 1)]
+    for ring in (cross, diag):
+        hits = [(dy, dx) for dy, dx in ring if pattern[(py + dy) % 2][(px + dx) % 2] == c]
+        if hits:
+            return hits
+    raise ValueError(f"pattern {cfa_name(pattern)} has no channel {c} near ({py}, {px})")
+
+
+def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
+    """Bilinear demosaic (supplement §4.3 step 4) of an H×W mosaic for any 2×2 pattern.
+
+    Measured values are kept; a missing value is the mean of the in-bounds neighbours of
+    that colour, so border pixels average only the neighbours that exist (no wrap-around,
+    unlike the official code). `matrix` (3×3), when given, is applied to every demosaiced
+    pixel on the fly (`rgb = matrix @ camera_rgb`: steps 5-6 fused, saving a pass).
+    Returns an H×W×3 float32 tensor (a view of channel-planar storage).
+    """
+    x = torch.as_tensor(mosaic, dtype=torch.float32)
+    h, w = x.shape
+    ny, nx = (h + 1) // 2, (w + 1) // 2
+    pattern = np.asarray(pattern)
+    m = np.eye(3) if matrix is None else np.asarray(matrix, dtype=np.float64)
+    # Polyphase planes of the mosaic zero-padded by one pixel: sub[a][b][i, j] = x[2i+a-1, 2j+b-1].
+    sub = [[torch.zeros((ny + 1, nx + 1), dtype=torch.float32) for b in range(2)] for a in range(2)]
+    for a in range(2):
+        for b in range(2):
+            part = x[1 - a :: 2, 1 - b :: 2]
+            sub[a][b][1 - a : 1 - a + part.shape[0], 1 - b : 1 - b + part.shape[1]] = part
+    valid_y = torch.zeros(2 * ny + 2)
+    valid_y[1 : h + 1] = 1
+    valid_x = torch.zeros(2 * nx + 2)
+    valid_x[1 : w + 1] = 1
+    poly = torch.empty((3, ny, 2, nx, 2), dtype=torch.float32)
+    for py in range(2):
+        for px in range(2):
+
+            def shifted(dy, dx):
+                a, b = 1 + py + dy, 1 + px + dx
+                return sub[a % 2][b % 2][a // 2 : a // 2 + ny, b // 2 : b // 2 + nx]
+
+            planes = []
+            for c in range(3):
+                if pattern[py, px] == c:
+                    planes.append(shifted(0, 0))
+                    continue
+                offsets = _neighbours(pattern, py, px, c)
+                total = shifted(*offsets[0]).clone()
+                for dy, dx in offsets[1:]:
+                    total.add_(shifted(dy, dx))
+                total.mul_(1.0 / len(offsets))
+                # Border lines see fewer neighbours: rescale them by len(offsets) / count.
+                inner = slice(1, max(1, ny - 1))
+                for rows, cols in [(slice(i, i + 1), slice(None)) for i in sorted({0, ny - 1})] + [
+                    (inner, slice(j, j + 1)) for j in sorted({0, nx - 1})
+                ]:
+                    count = sum(
+                        valid_y[1 + py + dy :: 2][:ny][rows, None] * valid_x[1 + px + dx :: 2][:nx][None, cols]
+                        for dy, dx in offsets
+                    )
+                    total[rows, cols] *= len(offsets) / count.clamp_min(1)
+                planes.append(total)
+            for c in range(3):
+                mixed = planes[0] * float(m[c, 0])
+                mixed.add_(planes[1], alpha=float(m[c, 1])).add_(planes[2], alpha=float(m[c, 2]))
+                poly[c, :, py, :, px] = mixed
+    return poly.view(3, 2 * ny, 2 * nx)[:, :h, :w].permute(1, 2, 0)
+
+
+def mosaic(rgb: np.ndarray, pattern) -> np.ndarray:
+    """Sample an H×W×3 image through the CFA: the H×W mosaic of measured channels."""
+    rgb = np.asarray(rgb)
+    h, w = rgb.shape[:2]
+    return np.take_along_axis(rgb, np.argmax(bayer_mask(pattern, h, w), -1)[..., None], -1)[..., 0]
+
+
+def bin_bayer_2x2(bayer: np.ndarray, saturated: np.ndarray | None = None):
+    """Raw-domain 2× downsampling by 2×2 Bayer-block binning.
+
+    Each 4×4 block (2×2 CFA tiles) becomes one CFA tile: every output pixel is the mean of
+    the four same-colour pixels of its block, so the pattern is kept. Odd trailing rows and
+    columns (less than a block) are dropped. A binned pixel is saturated if any input was.
+    Returns (binned, saturated-or-None).
+    """
+    h, w = (bayer.shape[0] // 4) * 4, (bayer.shape[1] // 4) * 4
+
+    def blocks(a):
+        return a[:h, :w].reshape(h // 4, 2, 2, w // 4, 2, 2)
+
+    binned = blocks(bayer).mean(axis=(1, 4), dtype=np.float32).reshape(h // 2, w // 2)
+    if saturated is None:
+        return binned, None
+    return binned, blocks(saturated).any(axis=(1, 4)).reshape(h // 2, w // 2)

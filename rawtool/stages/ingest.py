@@ -1,0 +1,130 @@
+"""`rawtool ingest`: DNG + EXIF → normalised float32 Bayer data, saturation masks, metadata.
+
+Streams one frame at a time into memory-mappable `.npy` arrays (N×H×W for CFA data, N×H×W×3
+for linear DNGs), so 100 frames of 12 MP need the memory of one. Records per frame the
+levels, CFA pattern, colour transforms and exposure, and for the scene the decisions later
+stages follow: whether exposure scaling is needed (more than one shutter speed), whether a
+Bayer mask applies (CFA data) and any binning.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from tqdm import tqdm
+
+from rawtool.errors import RawtoolError
+from rawtool.io.dng import read_metadata, read_pixels
+from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
+from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
+from rawtool.raw.levels import normalise, saturated
+from rawtool.scene import Scene, StageWriter, write_json_atomic
+
+SHUTTER_TOLERANCE = 0.01  # shutter times within 1 % are one speed
+
+
+def shutter_groups(times: list[float]) -> list[float]:
+    """Distinct shutter times (longest first), merging those within SHUTTER_TOLERANCE."""
+    distinct: list[float] = []
+    for t in sorted(times, reverse=True):
+        if not distinct or abs(t - distinct[-1]) > SHUTTER_TOLERANCE * distinct[-1]:
+            distinct.append(t)
+    return distinct
+
+
+def shutter_label(t: float) -> str:
+    return f"1/{1 / t:.0f} s" if t < 1 else f"{t:g} s"
+
+
+def _check_consistent(metas) -> None:
+    first = metas[0]
+    for m in metas[1:]:
+        if (m.width, m.height) != (first.width, first.height):
+            raise RawtoolError(f"{m.path}: size {m.width}×{m.height} differs from {first.path} "
+                               f"({first.width}×{first.height}); a scene needs one camera")
+        if m.linear != first.linear or (not m.linear and not np.array_equal(m.cfa_pattern, first.cfa_pattern)):
+            raise RawtoolError(f"{m.path}: CFA layout differs from {first.path}; a scene needs one camera")
+
+
+def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = None, progress: bool = True) -> dict:
+    """Ingest every `raw/*.dng` of the scene; returns the manifest."""
+    files = scene.raw_files()
+    if not scene.raw_dir.is_dir():
+        raise RawtoolError(f"{scene.raw_dir}: missing; put the DNG files there (or run `rawtool synth {scene.root}`)")
+    if not files:
+        raise RawtoolError(f"{scene.raw_dir}: no .dng files; put the DNG files there")
+    metas = [read_metadata(f, scene.sidecar(f)) for f in files]
+    _check_consistent(metas)
+    times = []
+    for m in metas:
+        if m.exposure_time is None and exposure_time is None:
+            raise RawtoolError(f"{m.path}: no ExposureTime recorded; pass --exposure-time SECONDS")
+        times.append(exposure_time if m.exposure_time is None else m.exposure_time)
+    distinct = shutter_groups(times)
+    t_ref = distinct[0]
+    linear = metas[0].linear
+    if bin2x2 and linear:
+        raise RawtoolError(f"{files[0]}: --bin applies to CFA data; this is a linear DNG")
+    h, w = metas[0].height, metas[0].width
+    if bin2x2:
+        h, w = h // 4 * 2, w // 4 * 2
+    shape = (len(files), h, w, 3) if linear else (len(files), h, w)
+    config = {"bin2x2": bin2x2, "exposure_time_override": exposure_time}
+
+    with StageWriter(scene, "ingest", config) as wr:
+        wr.record_inputs(files + [s for s in map(scene.sidecar, files) if s is not None])
+        bayer = np.lib.format.open_memmap(wr.path("bayer"), mode="w+", dtype=np.float32, shape=shape)
+        sat = np.lib.format.open_memmap(wr.path("saturated"), mode="w+", dtype=bool, shape=shape)
+        frames = []
+        for i, (f, m, t) in enumerate(tqdm(list(zip(files, metas, times)), desc="ingest", unit="frame",
+                                           disable=not progress)):
+            dn = read_pixels(f, m)
+            z, s = normalise(dn, m.black_level, m.white_level), saturated(dn, m.white_level)
+            if bin2x2:
+                z, s = bin_bayer_2x2(z, s)
+            bayer[i], sat[i] = z, s
+            for warning in m.warnings:
+                wr.warn(warning)
+            group = min(range(len(distinct)), key=lambda g: abs(distinct[g] - t))
+            frames.append({
+                "index": i,
+                "name": f.stem,
+                "file": scene.rel(f),
+                "exposure_time": t,
+                "exposure_ratio": t / t_ref,
+                "shutter_index": group,
+                "camera_to_rgb": camera_to_rgb_matrix(m.color_matrix).tolist(),
+                "raw_to_rgb": raw_to_rgb_matrix(m.color_matrix, m.as_shot_neutral).tolist(),
+                "saturated_fraction": float(s.mean()),
+                "below_zero_fraction": float((z < 0).mean()),
+                "mean": float(z.mean()),
+                "metadata": m.to_json(),
+            })
+        bayer.flush()
+        sat.flush()
+        del bayer, sat
+        write_json_atomic(wr.path("frames"), {"frames": frames})
+
+        if len(distinct) == 1:
+            wr.decide("exposure_scaling", False, f"all {len(files)} frames share one shutter speed "
+                      f"({shutter_label(t_ref)}): no exposure scaling needed")
+        else:
+            wr.decide("exposure_scaling", True, f"{len(distinct)} shutter speeds "
+                      f"({', '.join(map(shutter_label, distinct))}); reference {shutter_label(t_ref)} (the longest)")
+        if linear:
+            wr.decide("bayer_mask", False, "linear DNG (already demosaiced): no Bayer mask, no demosaic")
+        else:
+            wr.decide("bayer_mask", True, f"CFA data, pattern {cfa_name(metas[0].cfa_pattern)}")
+        wr.decide("binning", bin2x2, "2×2 Bayer-block binning (--bin)" if bin2x2 else "full resolution")
+        sources = sorted({m.color_matrix_source for m in metas})
+        wr.decide("color_matrix", sources, "the D65 colour matrix of each frame (eq. 20)")
+        wr.figures.update({
+            "frames": len(files),
+            "width": w,
+            "height": h,
+            "cfa": None if linear else cfa_name(metas[0].cfa_pattern),
+            "shutter_speeds": distinct,
+            "saturated_fraction": float(np.mean([fr["saturated_fraction"] for fr in frames])),
+            "below_zero_fraction": float(np.mean([fr["below_zero_fraction"] for fr in frames])),
+        })
+        return wr.commit()
+

@@ -1,0 +1,166 @@
+"""`rawtool synth`: a synthetic raw scene with ground truth, unprocessed as §4.3 inverts.
+
+Per view: render clean linear sRGB radiance, convert to white-balanced camera RGB through the
+inverse colour transform and the white balance (raw = neutral ⊙ rownorm(CM·RGB→XYZ) rgb, the
+inverse of eqs. 23-24), scale by the shutter time, apply the fast-shutter miscalibration of
+§4.4, mosaic through the CFA, add shot + read noise, quantise between black and white level,
+then write a real DNG, a camera-style JPEG and the ground truth (clean camera-RGB EXR at the
+normalised raw scale before noise and miscalibration, z-depth EXR, cameras JSON).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+from tqdm import tqdm
+
+from rawtool.errors import RawtoolError
+from rawtool.io.dng import write_dng
+from rawtool.io.images import write_exr, write_jpeg, write_png
+from rawtool.raw.cfa import mosaic, parse_cfa
+from rawtool.raw.colour import neutral_for_d65, raw_to_rgb_matrix, rgb_to_raw_matrix
+from rawtool.raw.levels import normalise, to_dn
+from rawtool.raw.noise import add_noise, gaussian_blur, noise_profile
+from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.scene import Scene, StageWriter, write_json_atomic
+from rawtool.synth.cameras import forward_facing_cameras, orbit_cameras
+from rawtool.synth.render import render_view
+from rawtool.synth.world import make_world
+
+# A real camera's D65 ColorMatrix2 and its D65 illuminant A ColorMatrix1 (Canon EOS 350D DNG).
+COLOR_MATRIX_D65 = np.array([[0.6018, -0.0617, -0.0965], [-0.8645, 1.5881, 0.2975], [-0.1530, 0.1719, 0.7642]])
+COLOR_MATRIX_A = np.array([[0.6159, -0.0945, -0.0745], [-0.6846, 1.3563, 0.3684], [-0.0802, 0.1086, 0.7555]])
+
+
+@dataclass
+class SynthConfig:
+    """Options of `rawtool synth` (the presets below fill them)."""
+
+    views: int = 24
+    width: int = 240
+    height: int = 180
+    layout: str = "forward"
+    shutters: list = field(default_factory=lambda: [1 / 60])
+    iso: float = 400.0
+    brightness: float = 0.5  # normalised raw value of a white diffuse surface at the longest shutter
+    emitters: int = 0
+    cfa: str = "RGGB"
+    black_level: int = 528
+    white_level: int = 4095
+    hot_pixels: int = 0
+    saturated_row: bool = False
+    miscalibration: list | None = None  # per-channel gain of the fast shutters (§4.4)
+    jpeg_blur: float = 0.7
+    seed: int = 0
+
+
+PRESETS = {
+    "demo": SynthConfig(),
+    "dark": SynthConfig(
+        views=32, shutters=[1 / 30, 1 / 120], iso=3200, brightness=0.04, emitters=3,
+        hot_pixels=20, saturated_row=True, miscalibration=[0.89, 0.93, 0.75], jpeg_blur=1.5,
+    ),
+    "360": SynthConfig(views=32, layout="360"),
+}
+
+
+def config_for(preset: str, **overrides) -> SynthConfig:
+    """A preset's configuration with the non-None overrides applied."""
+    if preset not in PRESETS:
+        raise RawtoolError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
+    if cfg.layout not in ("forward", "360"):
+        raise RawtoolError(f"unknown layout {cfg.layout!r}; choose forward or 360")
+    if cfg.views < 1 or cfg.width < 8 or cfg.height < 8 or min(cfg.shutters) <= 0:
+        raise RawtoolError("views must be ≥ 1, width and height ≥ 8, shutter times > 0")
+    return cfg
+
+
+def view_name(i: int) -> str:
+    return f"view_{i:03d}"
+
+
+def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = True) -> dict:
+    """Generate the scene into `scene` (refusing to replace user data unless `force`)."""
+    if not force and (scene.raw_files() or scene.image_files()):
+        raise RawtoolError(f"{scene.raw_dir}: already holds raw or image files; pass --force to replace them")
+    pattern = parse_cfa(cfg.cfa)
+    rng = np.random.default_rng(cfg.seed)
+    world = make_world(cfg.layout, seed=cfg.seed, n_emitters=cfg.emitters)
+    make_cameras = forward_facing_cameras if cfg.layout == "forward" else orbit_cameras
+    cameras = make_cameras(cfg.views, cfg.width, cfg.height, seed=cfg.seed)
+    neutral = neutral_for_d65(COLOR_MATRIX_D65)
+    to_raw = rgb_to_raw_matrix(COLOR_MATRIX_D65, neutral)
+    to_rgb = raw_to_rgb_matrix(COLOR_MATRIX_D65, neutral)
+    shot, read = noise_profile(cfg.iso)
+    t_ref = max(cfg.shutters)
+    gain = np.asarray(cfg.miscalibration if cfg.miscalibration else [1.0, 1.0, 1.0], dtype=np.float32)
+    black = np.full((2, 2), cfg.black_level, dtype=np.float64)
+
+    with StageWriter(scene, "synth", asdict(cfg), targets=("raw", "images")) as w:
+        records, depths, saturated, snr = [], [], 0, []
+        for i, cam in enumerate(tqdm(cameras, desc="synth", unit="view", disable=not progress)):
+            name = view_name(i)
+            shutter = cfg.shutters[i % len(cfg.shutters)]
+            scale = cfg.brightness * shutter / t_ref
+            miscal = gain if shutter < t_ref else np.ones(3, np.float32)
+            rgb, depth = render_view(world, cam)
+            clean = (rgb @ to_raw.T).astype(np.float32) * np.float32(scale)
+            expected = mosaic(clean * miscal, pattern)
+            noisy = add_noise(expected, shot, read, rng)
+            dn = to_dn(noisy, black, cfg.white_level)
+            if cfg.hot_pixels:
+                ys = rng.integers(0, cfg.height, cfg.hot_pixels)
+                xs = rng.integers(0, cfg.width, cfg.hot_pixels)
+                dn[ys, xs] = cfg.white_level
+            if cfg.saturated_row:
+                dn[0, :] = cfg.white_level
+            saturated += int((dn >= cfg.white_level).sum())
+            snr.append(float(expected.mean() / np.sqrt(shot * max(expected.mean(), 0) + read)))
+            write_dng(
+                w.dir("raw") / f"{name}.dng", dn, cfa_pattern=pattern, black_level=black,
+                white_level=cfg.white_level, as_shot_neutral=neutral, color_matrix1=COLOR_MATRIX_A,
+                color_matrix2=COLOR_MATRIX_D65, exposure_time=shutter, iso=cfg.iso,
+                noise_profile=[shot, read] * 3, model="synthetic",
+            )
+            jpeg_rgb = linear_rgb(normalise(dn, black, cfg.white_level), pattern, to_rgb).numpy()
+            display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur))
+            write_jpeg(w.dir("images") / f"{name}.jpg", quantize(display, 8))
+            exr_attrs = {"space": "camera_raw", "raw_to_rgb": to_rgb.tolist(), "view": name}
+            write_exr(w.path("linear", view=name), clean, attributes=exr_attrs)
+            write_exr(w.path("depth", view=name), depth)
+            clean_display, _ = tonemap(clean @ to_rgb.T.astype(np.float32))
+            write_png(w.path("preview", view=name), quantize(clean_display, 8))
+            depths.append(depth)
+            records.append({
+                "name": name, "camera": cam.to_json(), "exposure_time": shutter,
+                "exposure_scale": scale, "miscalibration": miscal.tolist(),
+                "depth_range": [float(depth.min()), float(depth.max())],
+            })
+        all_depth = np.concatenate([d.ravel() for d in depths])
+        cameras_json = {
+            "convention": "c2w is camera-to-world, OpenCV axes (+x right, +y down, +z forward); "
+                          "pixel centres at (i + 0.5, j + 0.5)",
+            "layout": cfg.layout,
+            "cfa": cfg.cfa,
+            "color_matrix": COLOR_MATRIX_D65.tolist(),
+            "as_shot_neutral": neutral.tolist(),
+            "raw_to_rgb": to_rgb.tolist(),
+            "noise_profile": [shot, read],
+            "ground_truth": "linear/*.exr: clean camera RGB at each view's normalised raw scale, before "
+                            "noise and before the fast-shutter miscalibration (E[raw] = mosaic(gt · miscalibration))",
+            "views": records,
+        }
+        write_json_atomic(w.path("cameras"), cameras_json)
+        w.decide("exposure_levels", len(set(cfg.shutters)),
+                 f"shutters {', '.join(f'1/{1 / s:.0f} s' for s in cfg.shutters)} assigned to views in turn")
+        w.decide("miscalibration", cfg.miscalibration,
+                 "per-channel gains applied to fast-shutter views (§4.4)" if cfg.miscalibration
+                 else "none: a perfectly calibrated sensor")
+        w.figures.update({
+            "views": cfg.views, "width": cfg.width, "height": cfg.height,
+            "depth_min": float(all_depth.min()), "depth_max": float(all_depth.max()),
+            "mean_snr": float(np.mean(snr)), "saturated_pixels": saturated,
+        })
+        return w.commit()

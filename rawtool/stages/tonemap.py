@@ -1,0 +1,104 @@
+"""`rawtool tonemap`: the supplement's postprocessing (§4.3 steps 1-9) and HDR curves.
+
+Inputs: a DNG file, a linear EXR (a render or a ground-truth view; camera-RGB EXRs carry
+their `raw_to_rgb` matrix as an attribute), or an ingested scene (all or named frames).
+Outputs: PNG (8 or 16 bit) and optionally the colour-corrected linear image of step 6 as EXR.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from rawtool.errors import RawtoolError
+from rawtool.io.dng import read_metadata, read_pixels
+from rawtool.io.images import read_exr, write_exr, write_png
+from rawtool.raw.colour import raw_to_rgb_matrix
+from rawtool.raw.levels import normalise
+from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.scene import Scene, StageWriter
+
+
+@dataclass
+class TonemapOptions:
+    """Display options shared by every input kind."""
+
+    curve: str = "srgb"
+    percentile: float = 97.0
+    exposure: float | None = None
+    ev: float = 0.0
+    white: float | None = None
+    bits: int = 8
+
+
+def linear_from_file(path: Path) -> tuple[torch.Tensor, str]:
+    """Colour-corrected linear sRGB (step 6) of a DNG or EXR file, and what it was."""
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise RawtoolError(f"{path}: no such file")
+    if suffix == ".exr":
+        pixels, attrs = read_exr(path)
+        if pixels.ndim != 3 or pixels.shape[2] < 3:
+            raise RawtoolError(f"{path}: expected an RGB EXR, got {pixels.shape[-1] if pixels.ndim == 3 else 1} channel(s)")
+        rgb = torch.from_numpy(np.ascontiguousarray(pixels[..., :3]))
+        if attrs.get("space") == "camera_raw":
+            return linear_rgb(rgb, None, np.asarray(attrs["raw_to_rgb"])), "camera-RGB EXR (raw_to_rgb attribute applied)"
+        return rgb, "linear sRGB EXR"
+    sidecar = path.with_suffix(".json")
+    meta = read_metadata(path, sidecar if sidecar.is_file() else None)
+    dn = read_pixels(path, meta)
+    z = normalise(dn, meta.black_level, meta.white_level)
+    matrix = raw_to_rgb_matrix(meta.color_matrix, meta.as_shot_neutral)
+    return linear_rgb(z, meta.cfa_pattern, matrix), f"DNG ({meta.camera})"
+
+
+def render_outputs(rgb: torch.Tensor, opts: TonemapOptions, png: Path, exr: Path | None) -> float:
+    """Tonemap `rgb` into `png` (and the linear image into `exr`); returns the exposure used."""
+    try:
+        display, white = tonemap(rgb, opts.curve, opts.percentile, opts.exposure, opts.ev, opts.white)
+    except ValueError as e:
+        raise RawtoolError(f"{png}: {e}; pass --exposure VALUE")
+    write_png(png, quantize(display, opts.bits))
+    if exr is not None:
+        write_exr(exr, rgb.contiguous().numpy())
+    return white
+
+
+def run_file(path: Path, output: Path, opts: TonemapOptions, linear_out: Path | None = None) -> dict:
+    """Tonemap one DNG or EXR file to `output` (no scene directory needed)."""
+    rgb, kind = linear_from_file(Path(path))
+    white = render_outputs(rgb, opts, Path(output), linear_out)
+    return {"input": str(path), "kind": kind, "output": str(output), "exposure": white,
+            "linear_out": str(linear_out) if linear_out else None}
+
+
+def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = None,
+              linear_out: bool = False, progress: bool = True) -> dict:
+    """Tonemap ingested frames (all, or those named) into `SCENE/tonemap/`."""
+    bayer, _, records, _ = scene.load_ingest()
+    by_name = {r["name"]: r for r in records}
+    names = frames or list(by_name)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise RawtoolError(f"{scene.artifact('ingest', 'frames')}: no frame named {unknown[0]!r}; "
+                           f"frames are {', '.join(list(by_name)[:5])}…")
+    config = {**asdict(opts), "frames": names, "linear_out": linear_out}
+    with StageWriter(scene, "tonemap", config) as w:
+        w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
+        exposures = {}
+        for name in tqdm(names, desc="tonemap", unit="frame", disable=not progress):
+            r = by_name[name]
+            pattern = r["metadata"]["cfa_pattern"]
+            rgb = linear_rgb(np.asarray(bayer[r["index"]]), pattern, np.asarray(r["raw_to_rgb"]))
+            exr = w.path("exr", view=name) if linear_out else None
+            exposures[name] = render_outputs(rgb, opts, w.path("png", view=name), exr)
+        w.decide("exposure", opts.exposure if opts.exposure is not None else f"p{opts.percentile:g}",
+                 "fixed by --exposure" if opts.exposure is not None
+                 else f"each frame's {opts.percentile:g}th percentile (eq. 25)")
+        w.figures.update({"frames": len(names), "curve": opts.curve,
+                          "median_exposure": float(np.median(list(exposures.values())))})
+        return w.commit()

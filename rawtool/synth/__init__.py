@@ -1,0 +1,1 @@
+"""The procedural scene generator: geometry, textures, cameras and a ray caster."""

@@ -1,0 +1,85 @@
+"""CFA patterns, Bayer masks, bilinear demosaic against explicit neighbour averages, binning."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
+                             mosaic, parse_cfa)
+
+
+def reference_demosaic(x, pattern):
+    """Textbook bilinear demosaic, pixel by pixel: keep the measured value; otherwise average
+    the in-bounds 4-connected neighbours of that colour, or the diagonal ones if none."""
+    h, w = x.shape
+    chan = lambda y, x_: pattern[y % 2][x_ % 2]  # noqa: E731
+    out = np.zeros((h, w, 3))
+    for y in range(h):
+        for i in range(w):
+            for c in range(3):
+                if chan(y, i) == c:
+                    out[y, i, c] = x[y, i]
+                    continue
+                for ring in ([(-1, 0), (1, 0), (0, -1), (0, 1)], [(-1, -1), (-1, 1), (1, -1), (1, 1)]):
+                    # which offsets carry colour c is a property of the pattern, not of the border
+                    offs = [(dy, dx) for dy, dx in ring if chan(y + dy, i + dx) == c]
+                    if offs:
+                        vals = [x[y + dy, i + dx] for dy, dx in offs if 0 <= y + dy < h and 0 <= i + dx < w]
+                        out[y, i, c] = np.mean(vals)
+                        break
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(CFA_PATTERNS))
+@pytest.mark.parametrize("shape", [(6, 8), (7, 9), (2, 2), (5, 4)])
+def test_demosaic_matches_neighbour_averages(name, shape):
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=shape).astype(np.float32)
+    pattern = parse_cfa(name)
+    got = demosaic_bilinear(x, pattern).numpy()
+    np.testing.assert_allclose(got, reference_demosaic(x, pattern), rtol=1e-5, atol=1e-6)
+
+
+def test_demosaic_fused_matrix_equals_matrix_after():
+    rng = np.random.default_rng(2)
+    x = rng.random((10, 12)).astype(np.float32)
+    m = rng.normal(size=(3, 3))
+    plain = demosaic_bilinear(x, parse_cfa("GRBG")).numpy()
+    fused = demosaic_bilinear(x, parse_cfa("GRBG"), m).numpy()
+    np.testing.assert_allclose(fused, plain @ m.T, rtol=1e-5, atol=1e-5)
+
+
+def test_demosaic_of_mosaic_of_constant_colour_is_exact():
+    rgb = np.broadcast_to(np.array([0.2, 0.5, 0.9], np.float32), (9, 11, 3))
+    for name in CFA_PATTERNS:
+        x = mosaic(rgb, parse_cfa(name))
+        np.testing.assert_allclose(demosaic_bilinear(x, parse_cfa(name)).numpy(), rgb, rtol=1e-6)
+
+
+def test_pattern_names_round_trip_and_mask_is_one_hot():
+    for name in CFA_PATTERNS:
+        p = parse_cfa(name)
+        assert cfa_name(p) == name
+        m = bayer_mask(p, 5, 7)
+        assert m.shape == (5, 7, 3) and (m.sum(-1) == 1).all()
+        assert m[..., 1].sum() in (17, 18)  # half the pixels are green
+        assert m[0, 0, p[0, 0]] and m[1, 1, p[1, 1]] and m[4, 6, p[0, 0]]
+    with pytest.raises(ValueError):
+        parse_cfa("RGBX")
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 6), st.sampled_from(sorted(CFA_PATTERNS)))
+def test_binning_averages_same_colour_pixels(hb, wb, name):
+    rng = np.random.default_rng(hb * 7 + wb)
+    x = rng.random((4 * hb, 4 * wb)).astype(np.float32)
+    sat = rng.random(x.shape) > 0.9
+    binned, bsat = bin_bayer_2x2(x, sat)
+    assert binned.shape == (2 * hb, 2 * wb)
+    for y in range(2 * hb):
+        for i in range(2 * wb):
+            by, bx, py, px = y // 2, i // 2, y % 2, i % 2
+            ys = [4 * by + py, 4 * by + py + 2]
+            xs = [4 * bx + px, 4 * bx + px + 2]
+            assert binned[y, i] == pytest.approx(np.mean([x[a, b] for a in ys for b in xs]), rel=1e-6)
+            assert bsat[y, i] == any(sat[a, b] for a in ys for b in xs)
