@@ -76,11 +76,12 @@ def main():
 @click.option("--saturated-row/--no-saturated-row", default=None, help="Saturate the first row (as iPhone raws).")
 @click.option("--miscalibration", type=float, nargs=3,
               help="Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75.")
+@click.option("--noise/--no-noise", default=None, help="Shot + read noise (default on); --no-noise: quantisation only.")
 @click.option("--seed", type=int, help="Random seed (geometry, textures, cameras, noise).")
 @click.option("--force", is_flag=True, help="Replace raw/ and images/ if the folder has them.")
 @quiet_opt
 def synth(scene, preset, views, width, height, layout, shutters, iso, brightness, emitters, cfa,
-          hot_pixels, saturated_row, miscalibration, seed, force, quiet):
+          hot_pixels, saturated_row, miscalibration, noise, seed, force, quiet):
     """Make a synthetic raw scene with ground truth in SCENE."""
     from rawtool.stages import synth as stage
 
@@ -88,7 +89,7 @@ def synth(scene, preset, views, width, height, layout, shutters, iso, brightness
         preset, views=views, width=width, height=height, layout=layout,
         shutters=list(shutters) or None, iso=iso, brightness=brightness, emitters=emitters, cfa=cfa,
         hot_pixels=hot_pixels, saturated_row=saturated_row,
-        miscalibration=list(miscalibration) if miscalibration else None, seed=seed,
+        miscalibration=list(miscalibration) if miscalibration else None, noise=noise, seed=seed,
     )
     summarise(stage.run(Scene(scene), cfg, force=force, progress=not quiet))
 

@@ -22,28 +22,32 @@ def srgb_encode(z: torch.Tensor) -> torch.Tensor:
     return torch.where(z <= SRGB_LINEAR_LIMIT, z * 12.92, high)
 
 
+def memory_order(z: torch.Tensor) -> torch.Tensor:
+    """A 1-D view of `z` in storage order (no copy for permuted views of dense storage)."""
+    order = sorted(range(z.ndim), key=lambda d: -z.stride(d))
+    return z.permute(order).reshape(-1)
+
+
 def percentile(z: torch.Tensor, p: float) -> float:
     """`numpy.percentile(z, p)` (linear interpolation between order statistics), exactly.
 
-    Selection instead of sorting: a strided sample brackets the answer, one pass counts
-    the values below the bracket and keeps those inside it, and only those are sorted.
-    Falls back to a full sort when the bracket misses (never wrong, only slower).
+    Selection instead of sorting: a strided sample gives a lower bound `lo` just below the
+    answer, one pass keeps the values at or above it, and only those are sorted. Falls back
+    to a full sort when the bound misses (never wrong, only slower).
     """
-    flat = torch.as_tensor(z, dtype=torch.float32).reshape(-1)
+    flat = memory_order(torch.as_tensor(z, dtype=torch.float32))
     n = flat.numel()
     rank = p / 100 * (n - 1)
     k = int(np.floor(rank))
     frac = rank - k
     k2 = min(k + 1, n - 1)
-    step = max(1, n // (1 << 20))
+    step = max(1, n // (1 << 18))
     if step > 1:
-        sample = flat[::step]
-        q = torch.tensor([max(0.0, p / 100 - 0.003), min(1.0, p / 100 + 0.003)])
-        lo, hi = torch.quantile(sample, q).tolist()
-        below = int(torch.count_nonzero(flat < lo))
-        inside = flat[(flat >= lo) & (flat <= hi)]
-        if below <= k and k2 < below + inside.numel():
-            ordered = torch.sort(inside).values
+        lo = float(torch.quantile(flat[::step], max(0.0, p / 100 - 0.003)))
+        upper = flat[flat >= lo]
+        below = n - upper.numel()
+        if 0 <= k - below and k2 - below < upper.numel():
+            ordered = torch.sort(upper).values
             a, b = ordered[k - below], ordered[k2 - below]
             return float(a + frac * (b - a))
     ordered = torch.sort(flat).values
@@ -111,11 +115,10 @@ def linear_rgb(bayer, pattern, raw_to_rgb) -> torch.Tensor:
 
 
 def quantize(display: torch.Tensor, bits: int = 8) -> np.ndarray:
-    """Display image in [0, 1] → H×W×3 uint8 or uint16 (round to nearest)."""
+    """Display image in [0, 1] → contiguous H×W×3 uint8 or uint16 (round to nearest)."""
     if bits not in (8, 16):
         raise ValueError("bits must be 8 or 16")
     top = (1 << bits) - 1
-    dtype = torch.uint8 if bits == 8 else torch.int32
-    q = display.mul(top).add_(0.5).clamp_(0, top).to(dtype)
-    q = q.contiguous().numpy()
-    return q if bits == 8 else q.astype(np.uint16)
+    out = torch.empty(display.shape, dtype=torch.uint8 if bits == 8 else torch.uint16)
+    out.copy_(display.mul(top).add_(0.5).clamp_(0, top))  # truncation after +0.5 rounds
+    return out.numpy()

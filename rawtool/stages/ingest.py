@@ -10,9 +10,9 @@ Bayer mask applies (CFA data) and any binning.
 from __future__ import annotations
 
 import numpy as np
-from tqdm import tqdm
 
 from rawtool.errors import RawtoolError
+from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
@@ -75,8 +75,7 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
         bayer = np.lib.format.open_memmap(wr.path("bayer"), mode="w+", dtype=np.float32, shape=shape)
         sat = np.lib.format.open_memmap(wr.path("saturated"), mode="w+", dtype=bool, shape=shape)
         frames = []
-        for i, (f, m, t) in enumerate(tqdm(list(zip(files, metas, times)), desc="ingest", unit="frame",
-                                           disable=not progress)):
+        for i, (f, m, t) in enumerate(progress_bar(list(zip(files, metas, times)), "ingest", "frame", progress)):
             dn = read_pixels(f, m)
             z, s = normalise(dn, m.black_level, m.white_level), saturated(dn, m.white_level)
             if bin2x2:

@@ -13,9 +13,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
-from tqdm import tqdm
 
 from rawtool.errors import RawtoolError
+from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import write_dng
 from rawtool.io.images import write_exr, write_jpeg, write_png
 from rawtool.raw.cfa import mosaic, parse_cfa
@@ -51,6 +51,7 @@ class SynthConfig:
     hot_pixels: int = 0
     saturated_row: bool = False
     miscalibration: list | None = None  # per-channel gain of the fast shutters (§4.4)
+    noise: bool = True  # False: quantisation only (the "∞ shutter" clean case of Table 2)
     jpeg_blur: float = 0.7
     seed: int = 0
 
@@ -100,7 +101,7 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
 
     with StageWriter(scene, "synth", asdict(cfg), targets=("raw", "images")) as w:
         records, depths, saturated, snr = [], [], 0, []
-        for i, cam in enumerate(tqdm(cameras, desc="synth", unit="view", disable=not progress)):
+        for i, cam in enumerate(progress_bar(cameras, "synth", "view", progress)):
             name = view_name(i)
             shutter = cfg.shutters[i % len(cfg.shutters)]
             scale = cfg.brightness * shutter / t_ref
@@ -108,7 +109,7 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
             rgb, depth = render_view(world, cam)
             clean = (rgb @ to_raw.T).astype(np.float32) * np.float32(scale)
             expected = mosaic(clean * miscal, pattern)
-            noisy = add_noise(expected, shot, read, rng)
+            noisy = add_noise(expected, shot, read, rng) if cfg.noise else expected
             dn = to_dn(noisy, black, cfg.white_level)
             if cfg.hot_pixels:
                 ys = rng.integers(0, cfg.height, cfg.hot_pixels)

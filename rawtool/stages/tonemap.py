@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from rawtool.errors import RawtoolError
+from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, write_exr, write_png
 from rawtool.raw.colour import raw_to_rgb_matrix
@@ -90,10 +90,10 @@ def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = Non
     with StageWriter(scene, "tonemap", config) as w:
         w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
         exposures = {}
-        for name in tqdm(names, desc="tonemap", unit="frame", disable=not progress):
+        for name in progress_bar(names, "tonemap", "frame", progress):
             r = by_name[name]
             pattern = r["metadata"]["cfa_pattern"]
-            rgb = linear_rgb(np.asarray(bayer[r["index"]]), pattern, np.asarray(r["raw_to_rgb"]))
+            rgb = linear_rgb(np.array(bayer[r["index"]]), pattern, np.asarray(r["raw_to_rgb"]))
             exr = w.path("exr", view=name) if linear_out else None
             exposures[name] = render_outputs(rgb, opts, w.path("png", view=name), exr)
         w.decide("exposure", opts.exposure if opts.exposure is not None else f"p{opts.percentile:g}",

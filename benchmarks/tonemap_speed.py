@@ -1,0 +1,80 @@
+"""Tonemap one 12 MP (4032×3024) Bayer frame: rawtool's §4.3 pipeline against LibRaw.
+
+Both start from decoded raw values in memory and produce a 16-bit sRGB image with linear
+(bilinear) demosaicing, camera white balance and no auto-brightening; LibRaw through
+`rawpy.postprocess`. Prints per-run medians and the ratio, measured in the same process.
+
+    python benchmarks/tonemap_speed.py [--runs 5] [--threads 2]
+"""
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import rawpy
+import torch
+
+from rawtool.io.dng import write_dng
+from rawtool.raw.cfa import parse_cfa
+from rawtool.raw.colour import raw_to_rgb_matrix
+from rawtool.raw.levels import normalise
+from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
+from rawtool.raw.colour import neutral_for_d65
+
+
+def median_time(fn, runs):
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    h, w = 3024, 4032
+    rng = np.random.default_rng(0)
+    # A smooth scene plus noise, so that the percentile and the curve see realistic values.
+    yy, xx = np.mgrid[0:h, 0:w]
+    scene = 0.3 + 0.25 * np.sin(xx / 180.0) * np.cos(yy / 240.0)
+    dn = np.clip(528 + (scene + 0.02 * rng.standard_normal((h, w))) * (4095 - 528), 0, 4095).astype(np.uint16)
+    neutral = neutral_for_d65(COLOR_MATRIX_D65)
+    pattern = parse_cfa("RGGB")
+    black = np.full((2, 2), 528.0)
+    matrix = raw_to_rgb_matrix(COLOR_MATRIX_D65, neutral)
+
+    def ours():
+        z = normalise(dn, black, 4095)
+        display, _ = tonemap(linear_rgb(z, pattern, matrix))
+        return quantize(display, 16)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frame.dng"
+        write_dng(path, dn, cfa_pattern=pattern, black_level=black, white_level=4095, as_shot_neutral=neutral,
+                  color_matrix1=COLOR_MATRIX_A, color_matrix2=COLOR_MATRIX_D65, exposure_time=1 / 60, iso=100)
+        raw = rawpy.imread(str(path))
+
+        def libraw():
+            return raw.postprocess(demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR, no_auto_bright=True,
+                                   output_bps=16, use_camera_wb=True, gamma=(2.4, 12.92), user_flip=0)
+
+        ours(), libraw()  # warm-up
+        t_ours = median_time(ours, args.runs)
+        t_libraw = median_time(libraw, args.runs)
+    print(f"12 MP ({w}×{h}) Bayer frame → 16-bit sRGB, {args.threads} threads, median of {args.runs} runs")
+    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s")
+    print(f"  LibRaw postprocess:       {t_libraw:.3f} s")
+    print(f"  ratio LibRaw / rawtool:   {t_libraw / t_ours:.2f}×")
+
+
+if __name__ == "__main__":
+    main()

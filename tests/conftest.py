@@ -1,0 +1,37 @@
+"""Shared fixtures: small synthetic scenes made once per session, and the real-data folder."""
+
+from pathlib import Path
+
+import pytest
+
+from rawtool.scene import Scene
+from rawtool.stages import synth
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared_data(*parts) -> Path:
+    """A path under ../shared/data, or skip the test when that folder is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"{p} not present (../shared is beside the repository only in CI and dev sessions)")
+    return p
+
+
+def make_scene(root: Path, preset="demo", **overrides) -> Scene:
+    scene = Scene(root)
+    synth.run(scene, synth.config_for(preset, **overrides), progress=False)
+    return scene
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(tmp_path_factory) -> Scene:
+    """4 views, 64×48, one shutter speed, ISO 400 (noisy)."""
+    return make_scene(tmp_path_factory.mktemp("tiny"), views=4, width=64, height=48)
+
+
+@pytest.fixture(scope="session")
+def clean_bracketed_scene(tmp_path_factory) -> Scene:
+    """4 views, 2 shutter speeds, miscalibrated fast shutter, BGGR, no noise, ISO 800."""
+    return make_scene(tmp_path_factory.mktemp("clean"), views=4, width=48, height=40, iso=800, noise=False,
+                      shutters=[1 / 30, 1 / 120], miscalibration=[0.89, 0.93, 0.75], cfa="BGGR")

@@ -1,0 +1,144 @@
+"""The command line as users run it: exit codes, one-line errors, nothing half written."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tifffile
+from click.testing import CliRunner
+
+from conftest import shared_data
+from rawtool.cli import main
+from rawtool.io.images import read_image
+
+
+def run(*args):
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    return result
+
+
+def assert_one_line_error(result, *needles):
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rawtool: error: "), result.stderr
+    assert "Traceback" not in result.output
+    for n in needles:
+        assert n in lines[0]
+
+
+def assert_nothing_written(scene):
+    assert not (scene / "ingest").exists()
+    assert not [p for p in scene.iterdir() if p.name.startswith(".")]
+
+
+def test_every_command_has_help():
+    for cmd in ([], ["synth"], ["ingest"], ["tonemap"], ["status"]):
+        r = run(*cmd, "--help")
+        assert r.exit_code == 0 and "Usage" in r.output
+
+
+def test_pipeline_and_status_json(tmp_path):
+    s = tmp_path / "demo"
+    assert run("synth", s, "--views", 3, "--width", 48, "--height", 32, "-q").exit_code == 0
+    assert run("status", s).output.splitlines()[1].split()[:2] == ["ingest", "missing"]
+    r = run("tonemap", s)
+    assert_one_line_error(r, "run `rawtool ingest")
+    assert run("ingest", s, "-q").exit_code == 0
+    assert run("tonemap", s, "-q", "--frames", "view_001", "--linear-out", "yes").exit_code == 0
+    assert (s / "tonemap" / "view_001.png").is_file() and (s / "tonemap" / "view_001.exr").is_file()
+    st = json.loads(run("status", s, "--json").output)
+    assert {k: v["state"] for k, v in st["stages"].items()} == {"synth": "done", "ingest": "done", "tonemap": "done"}
+    assert st["stages"]["ingest"]["manifest"]["figures"]["frames"] == 3
+    (s / "raw" / "view_000.dng").write_bytes((s / "raw" / "view_002.dng").read_bytes())
+    st = json.loads(run("status", s, "--json").output)
+    assert st["stages"]["ingest"]["state"] == "stale" and st["stages"]["tonemap"]["state"] == "stale"
+    assert "changed" in run("status", s).output
+
+
+def test_tonemap_single_file_without_scene(tmp_path, tiny_scene):
+    dng = tiny_scene.raw_dir / "view_000.dng"
+    out, exr = tmp_path / "x.png", tmp_path / "x.exr"
+    r = run("tonemap", dng, "-o", out, "--percentile", 99, "--linear-out", exr, "--bits", 16)
+    assert r.exit_code == 0, r.output
+    img = read_image(out)
+    assert img.shape == (48, 64, 3) and 0.2 < img.mean() < 0.9
+    # The EXR re-tonemaps to the same picture.
+    r = run("tonemap", exr, "-o", tmp_path / "y.png", "--percentile", 99, "--bits", 16)
+    assert r.exit_code == 0
+    np.testing.assert_allclose(read_image(tmp_path / "y.png"), img, atol=1 / 65535)
+    for curve in ("reinhard", "log"):
+        assert run("tonemap", exr, "-o", tmp_path / f"{curve}.png", "--curve", curve).exit_code == 0
+
+
+def test_tonemap_ground_truth_exr_uses_its_colour_matrix(tmp_path, tiny_scene):
+    gt = tiny_scene.artifact("synth", "linear", view="view_000")
+    r = run("tonemap", gt, "-o", tmp_path / "gt.png")
+    assert r.exit_code == 0 and "camera-RGB" in r.output
+    preview = read_image(tiny_scene.artifact("synth", "preview", view="view_000"))
+    np.testing.assert_allclose(read_image(tmp_path / "gt.png"), preview, atol=1.5 / 255)
+
+
+@pytest.mark.parametrize("problem", ["empty", "missing", "not_dng", "truncated", "no_matrix", "white_le_black"])
+def test_bad_input_exits_2_with_one_line(tmp_path, tiny_scene, problem):
+    s = tmp_path / "bad"
+    raw = s / "raw"
+    raw.mkdir(parents=True)
+    good = tiny_scene.raw_dir / "view_000.dng"
+    if problem == "missing":
+        shutil.rmtree(raw)
+    elif problem == "not_dng":
+        (raw / "a.dng").write_text("hello, I am not a DNG\n")
+    elif problem == "truncated":
+        (raw / "a.dng").write_bytes(good.read_bytes()[:3000])
+    elif problem in ("no_matrix", "white_le_black"):
+        white = 500 if problem == "white_le_black" else 4095
+        tags = [(50706, 1, 4, bytes([1, 4, 0, 0]), True), (33421, 3, 2, (2, 2), True),
+                (33422, 1, 4, bytes([0, 1, 1, 2]), True), (50714, 3, 1, (528,), True),
+                (50717, 3, 1, (white,), True), (50728, 5, 3, (1, 2, 1, 1, 1, 2), True),
+                (33434, 5, 1, (1, 100), True)]
+        if problem == "white_le_black":
+            tags.append((50722, 10, 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True))
+            tags.append((50779, 3, 1, (21,), True))
+        tifffile.imwrite(raw / "a.dng", np.full((8, 8), 1000, np.uint16), photometric=32803, extratags=tags)
+    r = run("ingest", s)
+    needle = {"empty": "no .dng files", "missing": "missing", "not_dng": "a.dng", "truncated": "a.dng",
+              "no_matrix": "ColorMatrix", "white_le_black": "WhiteLevel"}[problem]
+    assert_one_line_error(r, needle)
+    assert_nothing_written(s)
+
+
+def test_console_script_exit_code_and_stderr(tmp_path):
+    """The installed entry point, as shell pipelines call it."""
+    exe = shutil.which("rawtool") or str(__import__("pathlib").Path(sys.executable).with_name("rawtool"))
+    p = subprocess.run([exe, "ingest", str(tmp_path / "nowhere")], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "raw" in p.stderr
+
+
+def test_real_canon_550d_tonemaps_to_a_sensible_image(tmp_path):
+    dng = shared_data("real-raw", "canon550d_colorchart.dng")
+    out = tmp_path / "canon.png"
+    r = run("tonemap", dng, "-o", out)
+    assert r.exit_code == 0, r.output
+    img = read_image(out)
+    assert img.shape == (1156, 1734, 3)
+    # A colour chart: well exposed, not clipped wholesale, and with real colour in it.
+    assert 0.15 < img.mean() < 0.85 and (img >= 0.999).mean() < 0.1
+    chroma = img.max(-1) - img.min(-1)
+    assert np.percentile(chroma, 95) > 0.15
+
+
+@pytest.mark.parametrize("name,needle", [
+    ("canon350d_metadata_only.dng", "all pixels are 0"),
+    ("iphone12pro_metadata_only.dng", "pixel data"),
+    ("gopro_hero6_vc5.gpr", "compression 9"),
+    ("leica_m10_truncated.dng", "leica_m10_truncated.dng"),
+])
+def test_real_files_that_cannot_be_tonemapped_say_why(tmp_path, name, needle):
+    src = shared_data("real-raw", name)
+    out = tmp_path / "x.png"
+    r = run("tonemap", src, "-o", out)
+    assert_one_line_error(r, needle)
+    assert not out.exists() and not list(tmp_path.iterdir())

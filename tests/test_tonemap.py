@@ -1,0 +1,88 @@
+"""Tonemapping: sRGB curve vs colour-science, exact percentile vs numpy, HDR curves, quantising."""
+
+import colour
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from rawtool.raw.tonemap import (exposure_white, log_curve, percentile, quantize, reinhard, srgb_encode,
+                                 tonemap)
+
+
+def test_srgb_matches_colour_science():
+    z = np.concatenate([np.linspace(0, 0.01, 1001), np.linspace(0.01, 1, 10001)]).astype(np.float32)
+    ours = srgb_encode(torch.from_numpy(z)).numpy()
+    np.testing.assert_allclose(ours, colour.cctf_encoding(z.astype(np.float64), "sRGB"), atol=2e-7, rtol=1e-6)
+
+
+def test_srgb_branches_meet_at_the_threshold():
+    t = torch.tensor([0.0031308 * (1 - 1e-6), 0.0031308 * (1 + 1e-6)])
+    lo, hi = srgb_encode(t).tolist()
+    assert abs(lo - hi) < 1e-6
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 2_000_000), st.floats(0, 100), st.integers(0, 10))
+def test_percentile_is_numpy_exact(n, p, seed):
+    rng = np.random.default_rng(seed)
+    z = (rng.standard_normal(n) * rng.random() * 5).astype(np.float32)
+    if seed % 3 == 0:
+        z = np.round(z, 1)  # many ties
+    assert percentile(torch.from_numpy(z), p) == pytest.approx(float(np.percentile(z, p)), rel=1e-6, abs=1e-6)
+
+
+def test_percentile_exact_on_a_large_structured_image():
+    # Striped content aliases with the strided sample; the result must still be exact.
+    z = np.tile(np.arange(4096, dtype=np.float32) % 7, (1200, 1))
+    assert percentile(torch.from_numpy(z), 97) == pytest.approx(float(np.percentile(z, 97)))
+
+
+def test_tonemap_srgb_is_steps_7_to_9():
+    rng = np.random.default_rng(0)
+    rgb = (rng.random((20, 30, 3)) * 3 - 0.2).astype(np.float32)
+    out, white = tonemap(torch.from_numpy(rgb))
+    ref = colour.cctf_encoding(np.clip(rgb / np.percentile(rgb, 97), 0, 1).astype(np.float64), "sRGB")
+    assert white == pytest.approx(np.percentile(rgb, 97))
+    np.testing.assert_allclose(out.numpy(), ref, atol=1e-6)
+    out2, white2 = tonemap(torch.from_numpy(rgb), exposure=2.0, ev=1.0)
+    assert white2 == 2.0
+    np.testing.assert_allclose(out2.numpy(), colour.cctf_encoding(np.clip(rgb, 0, 1), "sRGB"), atol=1e-6)
+
+
+def test_exposure_of_a_black_image_is_an_error():
+    with pytest.raises(ValueError):
+        exposure_white(torch.zeros(4, 4, 3))
+
+
+def test_reinhard_maps_white_to_one_and_keeps_hue():
+    z = torch.tensor([[[0.5, 0.25, 0.125], [4.0, 2.0, 1.0], [0.0, 0.0, 0.0]]])
+    lum_white = float((z[0, 1] * torch.tensor([0.2126729, 0.7151522, 0.0721750])).sum())
+    out = reinhard(z, white=lum_white)
+    out_lum = (out * torch.tensor([0.2126729, 0.7151522, 0.0721750])).sum(-1)
+    assert float(out_lum[0, 1]) == pytest.approx(1.0, rel=1e-5)
+    ratio = out[0, 0] / z[0, 0]
+    assert torch.allclose(ratio, ratio[0].expand(3))  # colour ratios kept
+    assert torch.all(out[0, 2] == 0)
+    assert float(out_lum[0, 0]) < float(out_lum[0, 1])  # monotone
+
+
+def test_log_curve_endpoints_and_monotone():
+    z = torch.linspace(0, 10, 101)
+    y = log_curve(z, white=10.0)
+    assert float(y[0]) == 0 and float(y[-1]) == pytest.approx(1.0)
+    assert torch.all(y[1:] > y[:-1])
+
+
+def test_tonemap_curves_are_finite_on_extremes():
+    z = torch.tensor([[[-1.0, 0.0, 1e-12], [1e6, 1e6, 1e6], [1.0, 1e-3, 50.0]]])
+    for curve in ("srgb", "reinhard", "log"):
+        out, _ = tonemap(z, curve=curve, exposure=1.0)
+        assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
+
+
+def test_quantize_rounds_to_nearest():
+    d = torch.tensor([[[0.0, 0.5, 1.0]]])
+    assert quantize(d, 8).tolist() == [[[0, 128, 255]]]
+    q16 = quantize(d, 16)
+    assert q16.dtype == np.uint16 and q16.tolist() == [[[0, 32768, 65535]]]
