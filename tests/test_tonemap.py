@@ -36,6 +36,9 @@ def test_percentile_exact_on_a_large_structured_image():
     # Striped content aliases with the strided sample; the result must still be exact.
     z = np.tile(np.arange(4096, dtype=np.float32) % 7, (1200, 1))
     assert percentile(torch.from_numpy(z), 97) == pytest.approx(float(np.percentile(z, 97)))
+    z = np.random.default_rng(0).lognormal(size=(1100, 1000, 4)).astype(np.float32)
+    for p in (0, 3, 50, 97, 99.9, 100):
+        assert percentile(torch.from_numpy(z), p) == pytest.approx(float(np.percentile(z, p)), rel=1e-6)
 
 
 def test_tonemap_srgb_is_steps_7_to_9():

@@ -31,28 +31,23 @@ def memory_order(z: torch.Tensor) -> torch.Tensor:
 def percentile(z: torch.Tensor, p: float) -> float:
     """`numpy.percentile(z, p)` (linear interpolation between order statistics), exactly.
 
-    Selection instead of sorting: a strided sample gives a lower bound `lo` just below the
-    answer, one pass keeps the values at or above it, and only those are sorted. Falls back
-    to a full sort when the bound misses (never wrong, only slower).
+    For large images, selection instead of a full partition: a strided sample gives a bound
+    `lo` just below the answer, one multi-threaded pass keeps the values at or above it, and
+    only those are partitioned. Falls back to numpy when the bound misses (never wrong).
     """
     flat = memory_order(torch.as_tensor(z, dtype=torch.float32))
     n = flat.numel()
-    rank = p / 100 * (n - 1)
-    k = int(np.floor(rank))
-    frac = rank - k
-    k2 = min(k + 1, n - 1)
-    step = max(1, n // (1 << 18))
-    if step > 1:
-        lo = float(torch.quantile(flat[::step], max(0.0, p / 100 - 0.003)))
-        upper = flat[flat >= lo]
-        below = n - upper.numel()
-        if 0 <= k - below and k2 - below < upper.numel():
-            ordered = torch.sort(upper).values
-            a, b = ordered[k - below], ordered[k2 - below]
-            return float(a + frac * (b - a))
-    ordered = torch.sort(flat).values
-    a, b = ordered[k], ordered[k2]
-    return float(a + frac * (b - a))
+    if n >= 1 << 22:
+        rank = p / 100 * (n - 1)
+        k = int(np.floor(rank))
+        lo = float(np.quantile(flat[:: n >> 18].numpy(), max(0.0, p / 100 - 0.003)))
+        upper = flat[flat >= lo].numpy()
+        below = n - upper.size
+        k2 = min(k + 1, n - 1)
+        if below <= k and k2 - below < upper.size:
+            a, b = np.partition(upper, (k - below, k2 - below))[[k - below, k2 - below]]
+            return float(a + (rank - k) * (b - a))
+    return float(np.percentile(flat.numpy(), p))
 
 
 def exposure_white(rgb: torch.Tensor, p: float = 97.0, exposure: float | None = None) -> float:
