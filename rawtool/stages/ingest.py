@@ -13,6 +13,7 @@ import numpy as np
 
 from rawtool.errors import RawtoolError
 from rawtool.progress import progress as progress_bar
+from rawtool.io.arrays import NpyStackWriter
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
@@ -72,35 +73,29 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
 
     with StageWriter(scene, "ingest", config) as wr:
         wr.record_inputs(files + [s for s in map(scene.sidecar, files) if s is not None])
-        bayer = np.lib.format.open_memmap(wr.path("bayer"), mode="w+", dtype=np.float32, shape=shape)
-        sat = np.lib.format.open_memmap(wr.path("saturated"), mode="w+", dtype=bool, shape=shape)
         frames = []
-        for i, (f, m, t) in enumerate(progress_bar(list(zip(files, metas, times)), "ingest", "frame", progress)):
-            dn = read_pixels(f, m)
-            z, s = normalise(dn, m.black_level, m.white_level), saturated(dn, m.white_level)
-            if bin2x2:
-                z, s = bin_bayer_2x2(z, s)
-            bayer[i], sat[i] = z, s
-            for warning in m.warnings:
-                wr.warn(warning)
-            group = min(range(len(distinct)), key=lambda g: abs(distinct[g] - t))
-            frames.append({
-                "index": i,
-                "name": f.stem,
-                "file": scene.rel(f),
-                "exposure_time": t,
-                "exposure_ratio": t / t_ref,
-                "shutter_index": group,
-                "camera_to_rgb": camera_to_rgb_matrix(m.color_matrix).tolist(),
-                "raw_to_rgb": raw_to_rgb_matrix(m.color_matrix, m.as_shot_neutral).tolist(),
-                "saturated_fraction": float(s.mean()),
-                "below_zero_fraction": float((z < 0).mean()),
-                "mean": float(z.mean()),
-                "metadata": m.to_json(),
-            })
-        bayer.flush()
-        sat.flush()
-        del bayer, sat
+        with NpyStackWriter(wr.path("bayer"), shape, np.float32) as bayer, \
+                NpyStackWriter(wr.path("saturated"), shape, bool) as sat:
+            for i, (f, m, t) in enumerate(progress_bar(list(zip(files, metas, times)), "ingest", "frame", progress)):
+                z, s = normalised_frame(f, m, bin2x2)
+                bayer.write(i, z)
+                sat.write(i, s)
+                for warning in m.warnings:
+                    wr.warn(warning)
+                frames.append({
+                    "index": i,
+                    "name": f.stem,
+                    "file": scene.rel(f),
+                    "exposure_time": t,
+                    "exposure_ratio": t / t_ref,
+                    "shutter_index": min(range(len(distinct)), key=lambda g: abs(distinct[g] - t)),
+                    "camera_to_rgb": camera_to_rgb_matrix(m.color_matrix).tolist(),
+                    "raw_to_rgb": raw_to_rgb_matrix(m.color_matrix, m.as_shot_neutral).tolist(),
+                    "saturated_fraction": float(s.mean()),
+                    "below_zero_fraction": float((z < 0).mean()),
+                    "mean": float(z.mean()),
+                    "metadata": m.to_json(),
+                })
         write_json_atomic(wr.path("frames"), {"frames": frames})
 
         if len(distinct) == 1:
@@ -127,3 +122,10 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
         })
         return wr.commit()
 
+
+
+def normalised_frame(path, meta, bin2x2: bool):
+    """(eq. 22 normalised float32 frame, saturation mask) of one raw file, binned if asked."""
+    dn = read_pixels(path, meta)
+    z, s = normalise(dn, meta.black_level, meta.white_level), saturated(dn, meta.white_level)
+    return bin_bayer_2x2(z, s) if bin2x2 else (z, s)
