@@ -21,7 +21,7 @@ from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
 from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.levels import normalise
-from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
 from rawtool.raw.colour import neutral_for_d65
 
@@ -54,8 +54,7 @@ def main():
 
     def ours():
         z = normalise(dn, black, 4095)
-        display, _ = tonemap(linear_rgb(z, pattern, matrix))
-        return quantize(display, 16)
+        return tonemap(linear_rgb(z, pattern, matrix), bits=16)[0]
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frame.dng"

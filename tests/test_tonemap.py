@@ -6,8 +6,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from rawtool.raw.tonemap import (exposure_white, log_curve, percentile, quantize, reinhard, srgb_encode,
-                                 tonemap)
+from rawtool.raw.tonemap import exposure_white, log_curve, percentile, reinhard, srgb_encode, tonemap
 
 
 def test_srgb_matches_colour_science():
@@ -84,8 +83,14 @@ def test_tonemap_curves_are_finite_on_extremes():
         assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
 
 
-def test_quantize_rounds_to_nearest():
-    d = torch.tensor([[[0.0, 0.5, 1.0]]])
-    assert quantize(d, 8).tolist() == [[[0, 128, 255]]]
-    q16 = quantize(d, 16)
-    assert q16.dtype == np.uint16 and q16.tolist() == [[[0, 32768, 65535]]]
+def test_quantized_output_rounds_to_nearest_in_every_chunk():
+    rng = np.random.default_rng(3)
+    rgb = torch.from_numpy((rng.random((37, 5, 3)) * 1.2 - 0.1).astype(np.float32))
+    ref = colour.cctf_encoding(np.clip(rgb.numpy().astype(np.float64), 0, 1), "sRGB")
+    for bits in (8, 16):
+        q, _ = tonemap(rgb, exposure=1.0, bits=bits, chunk_rows=4)
+        top = (1 << bits) - 1
+        assert q.dtype == (np.uint8 if bits == 8 else np.uint16) and q.flags.c_contiguous
+        assert np.abs(q.astype(np.float64) - ref * top).max() <= 0.5 + 1e-2  # float32 ulp at 65535
+    q, _ = tonemap(torch.tensor([[[0.2140] * 3, [0.2158] * 3, [1.0] * 3]]), exposure=1.0, bits=8)
+    assert q[0, :, 0].tolist() == [127, 128, 255]  # 255·srgb: 127.49, 127.98, 255

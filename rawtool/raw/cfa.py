@@ -65,13 +65,16 @@ def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
     h, w = x.shape
     ny, nx = (h + 1) // 2, (w + 1) // 2
     pattern = np.asarray(pattern)
-    m = np.eye(3) if matrix is None else np.asarray(matrix, dtype=np.float64)
+    m = None if matrix is None else torch.as_tensor(np.asarray(matrix), dtype=torch.float32)
     # Polyphase planes of the mosaic zero-padded by one pixel: sub[a][b][i, j] = x[2i+a-1, 2j+b-1].
-    sub = [[torch.zeros((ny + 1, nx + 1), dtype=torch.float32) for b in range(2)] for a in range(2)]
+    sub = [[torch.empty((ny + 1, nx + 1), dtype=torch.float32) for b in range(2)] for a in range(2)]
     for a in range(2):
         for b in range(2):
             part = x[1 - a :: 2, 1 - b :: 2]
-            sub[a][b][1 - a : 1 - a + part.shape[0], 1 - b : 1 - b + part.shape[1]] = part
+            r, c = 1 - a + part.shape[0], 1 - b + part.shape[1]
+            sub[a][b][1 - a : r, 1 - b : c] = part
+            for pad in (sub[a][b][: 1 - a], sub[a][b][r:], sub[a][b][:, : 1 - b], sub[a][b][:, c:]):
+                pad.zero_()
     valid_y = torch.zeros(2 * ny + 2)
     valid_y[1 : h + 1] = 1
     valid_x = torch.zeros(2 * nx + 2)
@@ -84,14 +87,15 @@ def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
                 a, b = 1 + py + dy, 1 + px + dx
                 return sub[a % 2][b % 2][a // 2 : a // 2 + ny, b // 2 : b // 2 + nx]
 
-            planes = []
+            planes = torch.empty((3, ny, nx), dtype=torch.float32)
             for c in range(3):
+                total = planes[c]
                 if pattern[py, px] == c:
-                    planes.append(shifted(0, 0))
+                    total.copy_(shifted(0, 0))
                     continue
                 offsets = _neighbours(pattern, py, px, c)
-                total = shifted(*offsets[0]).clone()
-                for dy, dx in offsets[1:]:
+                torch.add(shifted(*offsets[0]), shifted(*offsets[1]), out=total)
+                for dy, dx in offsets[2:]:
                     total.add_(shifted(dy, dx))
                 total.mul_(1.0 / len(offsets))
                 # Border lines see fewer neighbours: rescale them by len(offsets) / count.
@@ -104,11 +108,9 @@ def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
                         for dy, dx in offsets
                     )
                     total[rows, cols] *= len(offsets) / count.clamp_min(1)
-                planes.append(total)
-            for c in range(3):
-                mixed = planes[0] * float(m[c, 0])
-                mixed.add_(planes[1], alpha=float(m[c, 1])).add_(planes[2], alpha=float(m[c, 2]))
-                poly[c, :, py, :, px] = mixed
+            if m is not None:
+                planes = (m @ planes.view(3, -1)).view(3, ny, nx)
+            poly[:, :, py, :, px] = planes
     return poly.view(3, 2 * ny, 2 * nx)[:, :h, :w].permute(1, 2, 0)
 
 

@@ -16,10 +16,14 @@ LUMINANCE = (0.2126729, 0.7151522, 0.0721750)
 
 
 def srgb_encode(z: torch.Tensor) -> torch.Tensor:
-    """The sRGB curve, eq. 21: 12.92 z below 0.0031308, 1.055 z^(1/2.4) - 0.055 above."""
+    """The sRGB curve, eq. 21: 12.92 z below 0.0031308, 1.055 z^(1/2.4) - 0.055 above.
+
+    Evaluated branch-free as `power(max(z, t)) + 12.92 min(z - t, 0)`: the power branch at
+    the threshold t equals 12.92 t (the curve is continuous), so below t this is 12.92 z.
+    """
     z = torch.as_tensor(z, dtype=torch.float32)
-    high = z.clamp_min(SRGB_LINEAR_LIMIT).pow_(1 / 2.4).mul_(1.055).sub_(0.055)
-    return torch.where(z <= SRGB_LINEAR_LIMIT, z * 12.92, high)
+    out = z.clamp_min(SRGB_LINEAR_LIMIT).pow_(1 / 2.4).mul_(1.055).sub_(0.055)
+    return out.add_((z - SRGB_LINEAR_LIMIT).clamp_max_(0), alpha=12.92)
 
 
 def memory_order(z: torch.Tensor) -> torch.Tensor:
@@ -78,23 +82,46 @@ def log_curve(z: torch.Tensor, white: float | None = None, strength: float = 16.
     return torch.log1p(strength * z.clamp_min(0)) / np.log1p(strength * white)
 
 
+def _display(z: torch.Tensor, curve: str, white: float | None) -> torch.Tensor:
+    """Exposure-normalised linear RGB → display values in [0, 1] by `curve` (may reuse `z`)."""
+    if curve == "srgb":
+        return srgb_encode(z.clamp_(0, 1)).clamp_(0, 1)
+    if curve == "reinhard":
+        return srgb_encode(reinhard(z, white).clamp_(0, 1)).clamp_(0, 1)
+    return log_curve(z, white).clamp_(0, 1)
+
+
 def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = None,
-            ev: float = 0.0, white: float | None = None) -> tuple[torch.Tensor, float]:
-    """Linear RGB (step 6 output) → display image in [0, 1], and the exposure used.
+            ev: float = 0.0, white: float | None = None, bits: int | None = None,
+            chunk_rows: int = 32):
+    """Linear RGB (step 6 output) → display image, and the exposure used.
 
     `srgb`: steps 7-9 exactly (eqs. 25-27). `reinhard` / `log`: the alternate HDR curves of
-    §4.3's last paragraph, on the same exposure-normalised image. `ev` scales by 2^ev.
+    §4.3's last paragraph, on the same exposure-normalised image (`white` defaults to the
+    image's largest value, found beforehand). `ev` scales by 2^ev. With `bits` (8 or 16)
+    the result is quantised (round to nearest) into a contiguous H×W×3 numpy array of
+    uint8/uint16; otherwise a float tensor in [0, 1]. Works in row chunks that stay in cache.
     """
     rgb = torch.as_tensor(rgb, dtype=torch.float32)
+    if curve not in CURVES:
+        raise ValueError(f"unknown curve {curve!r}; expected one of {', '.join(CURVES)}")
+    if bits not in (None, 8, 16):
+        raise ValueError("bits must be 8 or 16")
     scale = exposure_white(rgb, p, exposure)
-    z = rgb * (2.0**ev / scale)
-    if curve == "srgb":
-        return srgb_encode(z.clamp_(0, 1)), scale
-    if curve == "reinhard":
-        return srgb_encode(reinhard(z, white).clamp_(0, 1)), scale
-    if curve == "log":
-        return log_curve(z, white).clamp_(0, 1), scale
-    raise ValueError(f"unknown curve {curve!r}; expected one of {', '.join(CURVES)}")
+    gain = 2.0**ev / scale
+    if white is None and curve == "reinhard":
+        white = float((rgb * torch.tensor(LUMINANCE)).sum(-1).max()) * gain
+    elif white is None and curve == "log":
+        white = float(rgb.max()) * gain
+    dtype = torch.float32 if bits is None else (torch.uint8 if bits == 8 else torch.uint16)
+    out = torch.empty(rgb.shape, dtype=dtype)
+    top = None if bits is None else float((1 << bits) - 1)
+    for r0 in range(0, rgb.shape[0], chunk_rows):
+        d = _display(rgb[r0 : r0 + chunk_rows] * gain, curve, white)
+        if top is not None:
+            d = d.mul_(top).add_(0.5)  # in [0.5, top + 0.5]: truncation in copy_ rounds
+        out[r0 : r0 + chunk_rows].copy_(d)
+    return (out if bits is None else out.numpy()), scale
 
 
 def linear_rgb(bayer, pattern, raw_to_rgb) -> torch.Tensor:
@@ -107,13 +134,3 @@ def linear_rgb(bayer, pattern, raw_to_rgb) -> torch.Tensor:
     if x.ndim == 3:
         return x @ torch.as_tensor(raw_to_rgb, dtype=torch.float32).T
     return demosaic_bilinear(x, pattern, raw_to_rgb)
-
-
-def quantize(display: torch.Tensor, bits: int = 8) -> np.ndarray:
-    """Display image in [0, 1] → contiguous H×W×3 uint8 or uint16 (round to nearest)."""
-    if bits not in (8, 16):
-        raise ValueError("bits must be 8 or 16")
-    top = (1 << bits) - 1
-    out = torch.empty(display.shape, dtype=torch.uint8 if bits == 8 else torch.uint16)
-    out.copy_(display.mul(top).add_(0.5).clamp_(0, top))  # truncation after +0.5 rounds
-    return out.numpy()

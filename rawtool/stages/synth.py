@@ -22,7 +22,7 @@ from rawtool.raw.cfa import mosaic, parse_cfa
 from rawtool.raw.colour import neutral_for_d65, raw_to_rgb_matrix, rgb_to_raw_matrix
 from rawtool.raw.levels import normalise, to_dn
 from rawtool.raw.noise import add_noise, gaussian_blur, noise_profile
-from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter, write_json_atomic
 from rawtool.synth.cameras import forward_facing_cameras, orbit_cameras
 from rawtool.synth.render import render_view
@@ -126,13 +126,13 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
                 noise_profile=[shot, read] * 3, model="synthetic",
             )
             jpeg_rgb = linear_rgb(normalise(dn, black, cfg.white_level), pattern, to_rgb).numpy()
-            display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur))
-            write_jpeg(w.dir("images") / f"{name}.jpg", quantize(display, 8))
+            display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur), bits=8)
+            write_jpeg(w.dir("images") / f"{name}.jpg", display)
             exr_attrs = {"space": "camera_raw", "raw_to_rgb": to_rgb.tolist(), "view": name}
             write_exr(w.path("linear", view=name), clean, attributes=exr_attrs)
             write_exr(w.path("depth", view=name), depth)
-            clean_display, _ = tonemap(clean @ to_rgb.T.astype(np.float32))
-            write_png(w.path("preview", view=name), quantize(clean_display, 8))
+            preview, _ = tonemap(clean @ to_rgb.T.astype(np.float32), bits=8)
+            write_png(w.path("preview", view=name), preview)
             depths.append(depth)
             records.append({
                 "name": name, "camera": cam.to_json(), "exposure_time": shutter,

@@ -19,7 +19,7 @@ from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, write_exr, write_png
 from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.levels import normalise
-from rawtool.raw.tonemap import linear_rgb, quantize, tonemap
+from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter
 
 
@@ -59,10 +59,10 @@ def linear_from_file(path: Path) -> tuple[torch.Tensor, str]:
 def render_outputs(rgb: torch.Tensor, opts: TonemapOptions, png: Path, exr: Path | None) -> float:
     """Tonemap `rgb` into `png` (and the linear image into `exr`); returns the exposure used."""
     try:
-        display, white = tonemap(rgb, opts.curve, opts.percentile, opts.exposure, opts.ev, opts.white)
+        pixels, white = tonemap(rgb, opts.curve, opts.percentile, opts.exposure, opts.ev, opts.white, opts.bits)
     except ValueError as e:
         raise RawtoolError(f"{png}: {e}; pass --exposure VALUE")
-    write_png(png, quantize(display, opts.bits))
+    write_png(png, pixels)
     if exr is not None:
         write_exr(exr, rgb.contiguous().numpy())
     return white
