@@ -95,3 +95,31 @@ def test_linear_dng_needs_no_bayer_mask(tmp_path):
     assert m["decisions"]["bayer_mask"]["value"] is False
     assert bayer.shape == (1, 16, 20, 3)
     np.testing.assert_allclose(bayer[0], (rgb - 64.0) / (4095 - 64), atol=1e-7)
+
+
+def test_sensor_artefacts_reach_the_saturation_mask(tmp_path):
+    scene = make_scene(tmp_path / "s", views=2, width=64, height=48, hot_pixels=7, saturated_row=True,
+                       emitters=0, brightness=0.2)
+    ingest.run(scene, progress=False)
+    bayer, sat, _, m = scene.load_ingest()
+    assert sat[:, 0, :].all() and np.allclose(bayer[:, 0, :], 1.0)  # the saturated first row
+    assert 1 <= sat[:, 1:, :].sum(axis=(1, 2)).min() <= 7  # hot pixels (may coincide or hit row 0)
+    assert m["figures"]["saturated_fraction"] > 64 / (64 * 48)
+
+
+def test_noise_matches_the_recorded_noise_profile(tmp_path):
+    """Residuals of the noisy raw around the clean truth have variance shot·x + read (NoiseProfile)."""
+    scene = make_scene(tmp_path / "n", views=2, width=96, height=64, iso=3200, brightness=0.3)
+    ingest.run(scene, progress=False)
+    bayer, _, frames, _ = scene.load_ingest()
+    cams = json.loads(scene.artifact("synth", "cameras").read_text())
+    shot, read = cams["noise_profile"]
+    clean = np.stack([mosaic(read_exr(scene.artifact("synth", "linear", view=v["name"]))[0], parse_cfa("RGGB"))
+                      for v in cams["views"]])
+    resid = (bayer - clean).ravel()
+    x = clean.ravel()
+    for lo, hi in ((0.0, 0.05), (0.1, 0.3)):
+        sel = (x >= lo) & (x < hi)
+        assert sel.sum() > 500
+        expected = np.mean(shot * x[sel] + read)
+        assert np.var(resid[sel]) == pytest.approx(expected, rel=0.15)
