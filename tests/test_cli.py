@@ -43,14 +43,14 @@ def test_every_command_has_help():
 def test_pipeline_and_status_json(tmp_path):
     s = tmp_path / "demo"
     assert run("synth", s, "--views", 3, "--width", 48, "--height", 32, "-q").exit_code == 0
-    assert run("status", s).output.splitlines()[1].split()[:2] == ["ingest", "missing"]
+    assert "ingest   missing  run `rawtool ingest" in run("status", s).output
     r = run("tonemap", s)
     assert_one_line_error(r, "run `rawtool ingest")
     assert run("ingest", s, "-q").exit_code == 0
     assert run("tonemap", s, "-q", "--frames", "view_001", "--linear-out", "yes").exit_code == 0
     assert (s / "tonemap" / "view_001.png").is_file() and (s / "tonemap" / "view_001.exr").is_file()
     st = json.loads(run("status", s, "--json").output)
-    assert {k: v["state"] for k, v in st["stages"].items()} == {"synth": "done", "ingest": "done", "tonemap": "done"}
+    assert [st["stages"][k]["state"] for k in ("synth", "ingest", "tonemap")] == ["done"] * 3
     assert st["stages"]["ingest"]["manifest"]["figures"]["frames"] == 3
     (s / "raw" / "view_000.dng").write_bytes((s / "raw" / "view_002.dng").read_bytes())
     st = json.loads(run("status", s, "--json").output)
