@@ -142,3 +142,20 @@ def test_real_files_that_cannot_be_tonemapped_say_why(tmp_path, name, needle):
     r = run("tonemap", src, "-o", out)
     assert_one_line_error(r, needle)
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_real_canon_550d_ingests_with_an_explicit_exposure_time(tmp_path):
+    src = shared_data("real-raw", "canon550d_colorchart.dng")
+    scene = tmp_path / "canon"
+    (scene / "raw").mkdir(parents=True)
+    shutil.copy(src, scene / "raw" / "chart.dng")
+    assert_one_line_error(run("ingest", scene), "no ExposureTime", "--exposure-time")
+    assert_nothing_written(scene)
+    r = run("ingest", scene, "--exposure-time", "0.01", "-q")
+    assert r.exit_code == 0, r.output
+    m = json.loads((scene / "ingest" / "manifest.json").read_text())
+    assert m["figures"]["width"] == 1734 and m["figures"]["height"] == 1156 and m["figures"]["cfa"] == "RGGB"
+    assert m["decisions"]["color_matrix"]["value"] == ["ColorMatrix1 (no CalibrationIlluminant; assumed D65)"]
+    assert any("ColorMatrix1" in w for w in m["warnings"])
+    bayer = np.load(scene / "ingest" / "bayer.npy", mmap_mode="r")
+    assert bayer.min() < 0.01 and 0.01 < float(np.median(bayer)) < 0.9  # black 2056, white 15000
