@@ -1,0 +1,63 @@
+"""Affine colour alignment (supplement eqs. 29-30) and image metrics.
+
+Conventions: `x` is the ground truth, `y` the image matched to it, both H×W×C (colour last)
+or H×W mosaics (aligned per 2×2 CFA plane, i.e. per RGGB plane with the greens apart).
+Metrics take display images in [0, 1].
+"""
+
+import numpy as np
+from skimage.metrics import structural_similarity
+
+
+def affine_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares `a x + b ≈ y` over all elements: a = Cov(x, y)/Var(x) (eq. 29), b = ȳ - a x̄ (eq. 30).
+
+    A constant ground truth (Var(x) = 0) fits an offset only (a = 1).
+    """
+    x, y = np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()
+    mx, my = x.mean(), y.mean()
+    var = np.mean((x - mx) ** 2)
+    a = np.mean((x - mx) * (y - my)) / var if var > 0 else 1.0
+    return float(a), float(my - a * mx)
+
+
+def affine_align(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """`y` matched to `x` per channel (last axis): (y - b) / a with (a, b) from `affine_fit`.
+
+    Where the fit has no slope (|a| tiny: `y` carries no signal of `x`), the channel is
+    matched by its mean only, rather than amplified without bound.
+    """
+    y = np.asarray(y, np.float32)
+    out = np.empty_like(y)
+    for c in range(y.shape[-1]):
+        a, b = affine_fit(x[..., c], y[..., c])
+        if abs(a) < 1e-8:
+            a, b = 1.0, float(np.mean(y[..., c]) - np.mean(x[..., c]))
+        out[..., c] = (y[..., c] - b) / a
+    return out
+
+
+def affine_align_bayer(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Raw-domain alignment of H×W mosaics, per 2×2 CFA plane (the supplement's RGGB planes)."""
+    out = np.empty(np.shape(y), np.float32)
+    for py in range(2):
+        for px in range(2):
+            plane = (slice(py, None, 2), slice(px, None, 2))
+            out[plane] = affine_align(np.asarray(y)[plane][..., None], np.asarray(x)[plane][..., None])[..., 0]
+    return out
+
+
+def psnr(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Peak signal-to-noise ratio (peak 1) in dB, over `mask` (H×W bool) when given; inf when equal."""
+    err = (np.asarray(x, np.float64) - np.asarray(y, np.float64)) ** 2
+    if mask is not None:
+        err = err[np.asarray(mask, bool)]
+    mse = float(err.mean())
+    return float("inf") if mse == 0 else float(-10 * np.log10(mse))
+
+
+def ssim(x: np.ndarray, y: np.ndarray) -> float:
+    """Structural similarity of two H×W×3 display images (scikit-image, Gaussian window, σ = 1.5)."""
+    return float(structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
+                                       channel_axis=-1, gaussian_weights=True, sigma=1.5,
+                                       use_sample_covariance=False))
