@@ -21,7 +21,6 @@ import dataclasses
 import json
 import logging
 import os
-import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -33,6 +32,7 @@ import tifffile
 
 from rawtool.errors import RawtoolError
 from rawtool.raw.cfa import CFA_PATTERNS, cfa_name, parse_cfa
+from rawtool.scene import atomic_path
 
 CFA, LINEAR_RAW = 32803, 34892
 D65 = 21
@@ -190,15 +190,9 @@ def write_dng(path, mosaic, *, cfa_pattern, black_level, white_level, as_shot_ne
         (34855, "H", one(None if iso is None else round(iso))),  # ISOSpeedRatings
     ]
     extratags = [_extratag(*entry) for entry in entries if entry[2] is not None]
-    fd, temporary = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(Path(path)) as temporary:
         tifffile.imwrite(temporary, mosaic, photometric=CFA, extratags=extratags, metadata=None,
                          software="rawtool")
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
 
 
 class _LogMessages(logging.Handler):
