@@ -162,3 +162,59 @@ def status(scene, as_json):
         for r in s["reasons"]:
             click.echo(f"{'':17}{r}")
 
+
+
+@main.command()
+@scene_arg
+@click.option("--camera-model", default="SIMPLE_RADIAL", show_default=True,
+              type=click.Choice(["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
+              help="COLMAP camera model, one camera shared by all images.")
+@click.option("--matcher", default="auto", show_default=True, type=click.Choice(["auto", "exhaustive", "sequential"]),
+              help="Image pairs to match: auto = exhaustive up to 100 images, else sequential with loop closure.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed of attempt 1 (attempt k uses seed + k - 1).")
+@click.option("--attempts", type=int, default=5, show_default=True, help="Mapping attempts before giving up.")
+@click.option("--min-registered", type=float, default=1.0, show_default=True,
+              help="Share of the images that must register (1 = all); below it, retry.")
+@click.option("--max-image-size", type=int, default=1600, show_default=True,
+              help="Longest side in pixels for SIFT (keypoints are scaled back); 0 = full size.")
+@click.option("--option", "options", multiple=True, metavar="[ATTEMPT:]KEY=VALUE",
+              help="A COLMAP option for one attempt (a number) or all (default), e.g. 1:init_min_num_inliers=50; "
+                   "repeatable. Keys: init_min_num_inliers, init_min_tri_angle, abs_pose_min_num_inliers, "
+                   "sift_peak_threshold, … (see README).")
+@click.option("--force", is_flag=True, help="Run COLMAP even when the scene ships poses (sparse/0, poses_bounds.npy).")
+@click.option("--json", "as_json", is_flag=True, help="Print the manifest as JSON instead of a summary.")
+@quiet_opt
+def poses(scene, camera_model, matcher, seed, attempts, min_registered, max_image_size, options, force, as_json, quiet):
+    """Estimate camera poses of SCENE with COLMAP (or read the poses it ships)."""
+    from rawtool.stages import poses as stage
+
+    cfg = stage.PosesConfig(camera_model=camera_model, matcher=matcher, seed=seed, attempts=attempts,
+                            min_registered=min_registered, max_image_size=max_image_size,
+                            options=stage.parse_options(options))
+    manifest = stage.run(Scene(scene), cfg, force=force, progress=not quiet)
+    click.echo(json.dumps(manifest, indent=2)) if as_json else summarise(manifest)
+
+
+@main.command()
+@scene_arg
+@click.option("--percentiles", type=float, nargs=2, metavar="LOW HIGH",
+              help="Per-image near/far percentiles of the point depths [default: 0.1 99.9, as LLFF; 1 99 with --tighten].")
+@click.option("--near", type=float, help="Override the scene's near bound (scene units of poses/cameras.json).")
+@click.option("--far", type=float, help="Override the scene's far bound.")
+@click.option("--tighten", is_flag=True, help="Tighter bounds: 1st/99th percentiles and no 0.9 near margin "
+              "(COLMAP's bounds are often too wide, supplement).")
+@click.option("--max-error", type=float, default=2.0, show_default=True,
+              help="Keep points with reprojection error up to this many pixels (at the SIFT image size).")
+@click.option("--min-track-length", type=int, default=3, show_default=True,
+              help="Keep points seen in at least this many images.")
+@click.option("--layout", default="auto", show_default=True, type=click.Choice(["auto", "forward", "360"]),
+              help="Training normalisation: forward-facing (NDC) or 360° (contracted); auto detects it from the cameras.")
+@click.option("--json", "as_json", is_flag=True, help="Print the manifest as JSON instead of a summary.")
+def bounds(scene, percentiles, near, far, tighten, max_error, min_track_length, layout, as_json):
+    """Near/far bounds per image and for SCENE, and its training normalisation."""
+    from rawtool.stages import bounds as stage
+
+    cfg = stage.BoundsConfig(percentiles=tuple(percentiles) if percentiles else None, near=near, far=far,
+                             tighten=tighten, max_error=max_error, min_track_length=min_track_length, layout=layout)
+    manifest = stage.run(Scene(scene), cfg)
+    click.echo(json.dumps(manifest, indent=2)) if as_json else summarise(manifest)

@@ -58,6 +58,16 @@ ARTIFACTS = {
         "png": "{view}.png",
         "exr": "{view}.exr",
     },
+    "poses": {
+        "cameras": "cameras.json",
+        "sparse": "sparse/0",
+        "transforms": "transforms.json",
+        "previews": "previews/{view}.jpg",
+    },
+    "bounds": {
+        "bounds": "bounds.json",
+        "poses_bounds": "poses_bounds.npy",
+    },
 }
 
 
@@ -241,12 +251,26 @@ def _raw_inputs(scene: Scene) -> list[Path]:
     return files + [s for s in map(scene.sidecar, files) if s is not None]
 
 
+def _poses_inputs(scene: Scene) -> list[Path]:
+    """The camera images (or, without any, the ingest manifest its previews come from) and
+    any poses the scene ships."""
+    files = scene.image_files() or _manifest_input("ingest")(scene)
+    if scene.sparse_dir.is_dir():
+        files += sorted(p for p in scene.sparse_dir.iterdir() if p.is_file())
+    if scene.poses_bounds.is_file():
+        files.append(scene.poses_bounds)
+    return files
+
+
 # The pipeline, in order. Later stages join this table as they land.
 STAGES: dict[str, StageSpec] = {
     s.name: s
     for s in (
         StageSpec("synth", "synthetic raw scene with ground truth", lambda scene: []),
         StageSpec("ingest", "DNG + EXIF → normalised Bayer data + metadata", _raw_inputs),
+        StageSpec("poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", _poses_inputs),
+        StageSpec("bounds", "near/far per image and scene, scene normalisation",
+                  _manifest_input("poses"), upstream=("poses",)),
         StageSpec("tonemap", "postprocessed sRGB previews (supplement §4.3)",
                   _manifest_input("ingest"), upstream=("ingest",)),
     )

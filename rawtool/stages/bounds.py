@@ -1,0 +1,211 @@
+"""`rawtool bounds`: near/far depth bounds per image and for the scene, and the scene normalisation.
+
+Per registered image: the z-depths (along the camera axis) of the 3D points it observes,
+keeping points with a small reprojection error and a long enough track; near/far are low/high
+percentiles of them (0.1 and 99.9 by default, as LLFF's `imgs2poses`). The scene's near/far
+follow NeRF's LLFF loader: 0.9 × the smallest per-image near, the largest per-image far.
+`tighten` narrows both (1st/99th percentiles, no margin), after the supplement's observation
+that COLMAP's bounds are often too wide; `near`/`far` override the scene values.
+
+The training normalisation is detected from the camera distribution (forward-facing → NDC, as
+the paper's captures; cameras around the scene → 360°, contracted) unless `layout` is given.
+On a synthetic scene the bounds are compared with the true depth range of the visible
+geometry (synth's depth maps), in the true units through the poses' similarity alignment.
+
+Outputs in `bounds/`: `bounds.json` (per image and scene near/far, the normalisation) and
+LLFF `poses_bounds.npy`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rawtool.errors import RawtoolError
+from rawtool.geometry import camera_depths, depth_bounds, detect_layout, normalisation
+from rawtool.io import colmap
+from rawtool.scene import STAGES, Scene, StageWriter, write_json_atomic
+
+DEFAULT_PERCENTILES = (0.1, 99.9)
+TIGHT_PERCENTILES = (1.0, 99.0)
+NEAR_MARGIN = 0.9  # NeRF's LLFF loader: near = 0.9 · min(near_i)
+MIN_POINTS = 20  # fewer filtered points than this in an image: use all of its points
+MIN_TAIL = 3  # points at or beyond each bound (see geometry.depth_bounds)
+
+
+@dataclass
+class BoundsConfig:
+    """Options of `rawtool bounds`."""
+
+    percentiles: tuple | None = None  # (low, high); None: 0.1/99.9, or 1/99 with tighten
+    near: float | None = None
+    far: float | None = None
+    tighten: bool = False
+    max_error: float = 2.0  # px, in the images SIFT ran on (poses' feature size)
+    min_track_length: int = 3
+    layout: str = "auto"  # auto | forward | 360
+
+
+def _check_config(cfg: BoundsConfig) -> None:
+    if cfg.layout not in ("auto", "forward", "360"):
+        raise RawtoolError(f"layout {cfg.layout!r}: choose auto, forward or 360")
+    if cfg.percentiles is not None and not 0 <= cfg.percentiles[0] < cfg.percentiles[1] <= 100:
+        raise RawtoolError(f"--percentiles {cfg.percentiles[0]:g} {cfg.percentiles[1]:g}: need 0 ≤ LOW < HIGH ≤ 100")
+    if cfg.near is not None and cfg.near <= 0:
+        raise RawtoolError("--near must be positive")
+    if cfg.near is not None and cfg.far is not None and cfg.far <= cfg.near:
+        raise RawtoolError(f"--far {cfg.far:g} must exceed --near {cfg.near:g}")
+
+
+def image_bounds(c2w: np.ndarray, observed: dict, low: float, high: float, max_error_px: float,
+                 min_track_length: int) -> dict:
+    """Near/far of one image from the points it observes (`colmap.observed_points` entry)."""
+    z = camera_depths(c2w, observed["xyz"])
+    front = z > 0
+    keep = front & (observed["error"] <= max_error_px) & (observed["track_length"] >= min_track_length)
+    filtered = int(keep.sum()) >= MIN_POINTS
+    use = keep if filtered else front
+    if not use.any():
+        return {"points": int(len(z)), "points_kept": 0, "near": None, "far": None, "filtered": False}
+    near, far = depth_bounds(z[use], low, high, MIN_TAIL)
+    return {"points": int(len(z)), "points_kept": int(use.sum()), "near": near, "far": far, "filtered": filtered}
+
+
+def _truth_ranges(scene: Scene) -> dict | None:
+    path = scene.artifact("synth", "cameras")
+    if scene.read_manifest("synth") is None or not path.is_file():
+        return None
+    return {v["name"]: v["depth_range"] for v in json.loads(path.read_text())["views"]}
+
+
+def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
+    """Compute the bounds and normalisation of a posed scene; returns the manifest."""
+    cfg = cfg or BoundsConfig()
+    _check_config(cfg)
+    scene.require("poses")
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    views = cams["views"]
+    if not views:
+        raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: no registered views; rerun `rawtool poses`")
+    names = [v["name"] for v in views]
+    c2w = np.stack([np.asarray(v["c2w"], dtype=np.float64) for v in views])
+    low, high = cfg.percentiles or (TIGHT_PERCENTILES if cfg.tighten else DEFAULT_PERCENTILES)
+    margin = 1.0 if cfg.tighten else NEAR_MARGIN
+
+    with StageWriter(scene, "bounds", asdict(cfg)) as w:
+        w.record_inputs(STAGES["bounds"].inputs(scene))
+        per_view = {}
+        if cams["model"] is not None:
+            model_path = scene.root / cams["model"]
+            observed = colmap.observed_points(colmap.read_model(model_path))
+            by_stem = {Path(n).stem: o for n, o in observed.items()}
+            max_error_px = cfg.max_error / cams.get("feature_scale", 1.0)
+            for name, m in zip(names, c2w):
+                per_view[name] = image_bounds(m, by_stem[name], low, high, max_error_px, cfg.min_track_length)
+            w.decide("source", cams["model"], f"z-depths of the 3D points each image observes in {cams['model']}")
+            w.decide("percentiles", [low, high], f"per image near/far = the {low:g} / {high:g} percentiles of "
+                     f"its point depths, each with ≥ {MIN_TAIL} points beyond it" + (" (--tighten)" if cfg.tighten and cfg.percentiles is None else
+                                           " (LLFF's imgs2poses)" if (low, high) == DEFAULT_PERCENTILES else ""))
+            unfiltered = [n for n, b in per_view.items() if not b["filtered"]]
+            w.decide("point_filter", {"max_error_px": max_error_px, "min_track_length": cfg.min_track_length},
+                     f"points with reprojection error ≤ {max_error_px:.3g} px (full-size pixels; {cfg.max_error:g} px "
+                     f"at the feature size) and tracks of ≥ {cfg.min_track_length} images"
+                     + (f"; all points kept for {len(unfiltered)} image(s) with < {MIN_POINTS} passing" if unfiltered else ""))
+            for n in [n for n, b in per_view.items() if b["near"] is None]:
+                w.warn(f"{n}: observes no 3D point in front of it; the scene bounds leave it out")
+        elif cams.get("shipped_bounds"):
+            for name in names:
+                near, far = cams["shipped_bounds"][name]
+                per_view[name] = {"points": None, "points_kept": None, "near": near, "far": far, "filtered": False}
+            w.decide("source", "poses_bounds.npy", "the scene ships no 3D points: per image near/far as shipped")
+        else:
+            raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: no model and no shipped bounds; "
+                               "rerun `rawtool poses --force`")
+
+        valid = [b for b in per_view.values() if b["near"] is not None]
+        if not valid:
+            raise RawtoolError(f"{scene.root / cams['model']}: no image observes any 3D point; rerun `rawtool poses`")
+        near = margin * min(b["near"] for b in valid)
+        far = max(b["far"] for b in valid)
+        w.decide("scene_bounds", [near, far],
+                 f"near = {margin:g} × the smallest image near, far = the largest image far"
+                 + (" (--tighten: no margin)" if cfg.tighten else " (NeRF's LLFF loader)"))
+        if cfg.near is not None or cfg.far is not None:
+            near = cfg.near if cfg.near is not None else near
+            far = cfg.far if cfg.far is not None else far
+            if far <= near:
+                raise RawtoolError(f"near {near:g} ≥ far {far:g}; pass both --near and --far")
+            w.decide("override", [near, far], "--near/--far replace the scene bounds and every image's "
+                     "poses_bounds.npy row")
+            for b in per_view.values():
+                b["near"], b["far"] = near, far
+
+        if cfg.layout == "auto":
+            layout, angle = detect_layout(c2w)
+            why = (f"every camera looks within {angle:.1f}° of the mean viewing direction (≤ 45°): forward-facing, "
+                   "rays in NDC as the paper's captures" if layout == "forward" else
+                   f"viewing directions spread up to {angle:.1f}° from their mean (> 45°): cameras around the "
+                   "scene, 360° unbounded (contracted)")
+        else:
+            layout, why = cfg.layout, "set by --layout"
+        norm = normalisation(c2w, layout, near)
+        w.decide("normalisation", {"layout": layout, "ndc": norm["ndc"], "scale": norm["scale"]},
+                 why + ("; recentred on the average pose, scaled by 1/(0.75·near)" if layout == "forward"
+                        else "; centred on the cameras' focus point, farthest camera at radius 1"))
+
+        w.figures.update({"views": len(names), "near": near, "far": far, "layout": layout})
+        truth = _truth_ranges(scene)
+        if truth is not None and "truth_alignment" in cams:
+            w.figures.update(_against_truth(per_view, truth, cams["truth_alignment"]["scale"], near, far))
+        if scene.poses_bounds.is_file() and cams["source"] != "poses_bounds.npy":
+            _, _, shipped = colmap.read_poses_bounds(scene.poses_bounds)
+            w.figures.update({"shipped_near": float(shipped[:, 0].min()), "shipped_far": float(shipped[:, 1].max())})
+        write_json_atomic(w.path("bounds"), {
+            "convention": "z-depths along each camera's viewing axis, in the units of poses/cameras.json",
+            "scene": {"near": near, "far": far},
+            "views": [{"name": n, **per_view[n]} for n in names],
+            "normalisation": norm,
+        })
+        _write_llff(w, scene, cams, names, c2w, per_view, near, far, cfg)
+        return w.commit()
+
+
+def _write_llff(w: StageWriter, scene: Scene, cams: dict, names, c2w, per_view, near, far, cfg) -> None:
+    camera = cams["camera"]
+    if cams["source"] == "poses_bounds.npy" and cfg.near is None and cfg.far is None:
+        w.decide("poses_bounds", "left out", "the scene ships poses_bounds.npy and these bounds are its own")
+        return
+    rows = np.array([[per_view[n]["near"] if per_view[n]["near"] is not None else near,
+                      per_view[n]["far"] if per_view[n]["far"] is not None else far] for n in names])
+    colmap.write_poses_bounds(w.path("poses_bounds"), c2w, rows, camera["height"], camera["width"], camera["fx"])
+    distortion = [camera[k] for k in ("k1", "k2", "p1", "p2")]
+    w.decide("poses_bounds", "written", f"LLFF rows for {len(names)} views sorted by name, hwf "
+             f"{camera['height']}×{camera['width']}, focal {camera['fx']:.2f} px"
+             + ("" if camera["fx"] == camera["fy"] else f" (fx; fy {camera['fy']:.2f} px)")
+             + ("" if not any(distortion) else
+                f"; LLFF stores no distortion (this {camera['model']} camera has k1={camera['k1']:.3g}): "
+                "undistort the images for LLFF loaders, or use transforms.json"))
+
+
+def _against_truth(per_view: dict, truth: dict, scale: float, near: float, far: float) -> dict:
+    """Estimated bounds in the true units against the true depth ranges of the visible geometry."""
+    names = [n for n, b in per_view.items() if b["near"] is not None and n in truth]
+    true_near = min(truth[n][0] for n in names)
+    true_far = max(truth[n][1] for n in names)
+    enclosed = [per_view[n]["near"] * scale <= truth[n][0] and per_view[n]["far"] * scale >= truth[n][1] for n in names]
+    for n in names:
+        per_view[n]["true_near"], per_view[n]["true_far"] = truth[n]
+    est_near, est_far = near * scale, far * scale
+    near_err = [abs(per_view[n]["near"] * scale / truth[n][0] - 1) for n in names]
+    far_err = [abs(per_view[n]["far"] * scale / truth[n][1] - 1) for n in names]
+    return {
+        "true_near": true_near, "true_far": true_far,
+        "near_true_units": est_near, "far_true_units": est_far,
+        "encloses_truth": bool(est_near <= true_near and est_far >= true_far),
+        "width_ratio": (est_far - est_near) / (true_far - true_near),
+        "views_enclosing_truth": float(np.mean(enclosed)),
+        "view_near_rel_error": float(np.mean(near_err)), "view_far_rel_error": float(np.mean(far_err)),
+    }

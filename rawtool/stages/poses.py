@@ -1,0 +1,433 @@
+"""`rawtool poses`: camera poses by COLMAP (pycolmap, CPU SIFT), retried until enough images register.
+
+Inputs: `images/*` (camera JPEGs), or where a scene has none, previews made from the ingested
+raw frames by the §4.3 postprocessing. A scene that ships poses (`sparse/0`, or only
+`poses_bounds.npy`, the RawNeRF dataset layout) is read instead of running COLMAP, unless
+`force`.
+
+COLMAP runs as the paper's users run it by hand, automated: one shared camera, exhaustive
+matching for small scenes and sequential matching (with keyframe loop closure) for large ones,
+incremental mapping with an explicit seed; when fewer than `min_registered` of the images
+register, it retries with new seeds and, on later attempts, relaxed low-light options (fewer
+initial inliers, a smaller initial triangulation angle, a lower SIFT peak threshold). It keeps
+the best model (most registered images, then lowest reprojection error). Every attempt is in
+the manifest. On a synthetic scene each attempt is scored against the ground-truth cameras.
+
+Outputs in `poses/`: `sparse/0/` (COLMAP binary model), `cameras.json` (our poses: c2w in
+OpenCV axes, shared intrinsics and distortion), `transforms.json` (nerfstudio), and
+`previews/*.jpg` when COLMAP ran on previews.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rawtool.errors import RawtoolError
+from rawtool.geometry import pose_errors
+from rawtool.io import colmap
+from rawtool.io.images import write_jpeg
+from rawtool.progress import progress as progress_bar
+from rawtool.raw.tonemap import linear_rgb, tonemap
+from rawtool.scene import STAGES, Scene, StageWriter, write_json_atomic
+
+MIN_IMAGES = 3
+EXHAUSTIVE_MAX_IMAGES = 100  # above this, exhaustive matching's N² pairs cost more than they give
+CONVENTION = ("c2w is camera-to-world, OpenCV/COLMAP axes (+x right, +y down, +z forward); "
+              "intrinsics in pixels of the images COLMAP read, pixel centres at (i + 0.5, j + 0.5); "
+              "distortion as COLMAP/OpenCV k1, k2 (radial), p1, p2 (tangential)")
+
+# Options per attempt (NOTES.md §2, low-light failures): attempt 1 is COLMAP's defaults;
+# attempt 2 relaxes the initial pair as LLFF did for forward-facing captures (4°), attempt 3
+# further; attempts 4 and on also lower the SIFT peak threshold, which helps dim, low-contrast
+# JPEGs (on very noisy ones it adds noise features: hence last). The last entry repeats.
+RELAXATION = (
+    {},
+    {"init_min_num_inliers": 30, "init_min_tri_angle": 4.0, "abs_pose_min_num_inliers": 15},
+    {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10},
+    {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10,
+     "sift_peak_threshold": 0.004},
+    {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10,
+     "sift_peak_threshold": 0.002},
+)
+
+
+class PosesFailed(RawtoolError):
+    """COLMAP registered too few images in every attempt; `attempts` holds their records."""
+
+    def __init__(self, message: str, attempts: list):
+        super().__init__(message)
+        self.attempts = attempts
+
+
+@dataclass
+class PosesConfig:
+    """Options of `rawtool poses`."""
+
+    camera_model: str = "SIMPLE_RADIAL"
+    matcher: str = "auto"  # auto | exhaustive | sequential
+    seed: int = 0
+    attempts: int = 5
+    min_registered: float = 1.0  # share of the images that must register
+    max_image_size: int = 1600  # longest side for SIFT (keypoints are scaled back); ≤ 0: full size
+    options: dict = field(default_factory=dict)  # "all" or attempt number ("1", "2", …) → {option: value}
+
+
+def parse_options(items) -> dict:
+    """`--option` values `[ATTEMPT:]KEY=VALUE` (ATTEMPT a number or `all`, default all) → the
+    `options` of PosesConfig."""
+    out: dict = {}
+    for item in items or ():
+        target, _, assignment = item.rpartition(":") if ":" in item else ("all", "", item)
+        key, eq, value = assignment.partition("=")
+        if not eq or key not in colmap.ATTEMPT_OPTIONS or not (target == "all" or target.isdigit()):
+            raise RawtoolError(f"--option {item!r}: expected [ATTEMPT:]KEY=VALUE with ATTEMPT a number or "
+                               f"'all' and KEY one of {', '.join(colmap.ATTEMPT_OPTIONS)}")
+        kind = colmap.ATTEMPT_OPTIONS[key][2]
+        try:
+            out.setdefault(target, {})[key] = kind(value)
+        except ValueError:
+            raise RawtoolError(f"--option {item!r}: {value!r} is not a valid {kind.__name__}")
+    return out
+
+
+def attempt_options(cfg: PosesConfig, index: int) -> dict:
+    """The COLMAP options of attempt `index` (0-based): the relaxation step, then `--option`s."""
+    opts = dict(RELAXATION[min(index, len(RELAXATION) - 1)])
+    opts.update(cfg.options.get("all", {}))
+    opts.update(cfg.options.get(str(index + 1), {}))
+    return opts
+
+
+def _check_config(cfg: PosesConfig) -> None:
+    if cfg.camera_model not in colmap.CAMERA_MODELS:
+        raise RawtoolError(f"camera model {cfg.camera_model!r}: choose one of {', '.join(colmap.CAMERA_MODELS)}")
+    if cfg.matcher not in ("auto", "exhaustive", "sequential"):
+        raise RawtoolError(f"matcher {cfg.matcher!r}: choose auto, exhaustive or sequential")
+    if cfg.attempts < 1:
+        raise RawtoolError("--attempts must be at least 1")
+    if not 0 < cfg.min_registered <= 1:
+        raise RawtoolError("--min-registered must be a share in (0, 1]")
+
+
+def _say(progress: bool, line: str) -> None:
+    if progress:
+        print(f"poses: {line}", file=sys.stderr, flush=True)
+
+
+# -- inputs -------------------------------------------------------------------------------------------
+
+def _check_images(files: list[Path]) -> tuple[int, int]:
+    """Every image decodes and all share one size (one camera); returns (width, height)."""
+    sizes = {f: colmap.decoded_size(f) for f in files}
+    first = files[0]
+    for f, size in sizes.items():
+        if size != sizes[first]:
+            raise RawtoolError(f"{f}: size {size[0]}×{size[1]} differs from {first.name} "
+                               f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size")
+    return sizes[first]
+
+
+def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:
+    """8-bit sRGB JPEGs of the ingested frames (§4.3 postprocessing, exposure at p97)."""
+    bayer, _, frames, _ = scene.load_ingest()
+    out = []
+    for r in progress_bar(frames, "previews", "frame", progress):
+        rgb = linear_rgb(np.array(bayer[r["index"]]), r["metadata"].get("cfa_pattern"), np.asarray(r["raw_to_rgb"]))
+        display, _ = tonemap(rgb, bits=8)
+        path = w.path("previews", view=r["name"])
+        write_jpeg(path, display)
+        out.append(path)
+    return out
+
+
+# -- ground truth -----------------------------------------------------------------------------------
+
+def _truth(scene: Scene) -> dict | None:
+    """Ground-truth cameras by view name, and the scene extent, when `synth` made the scene."""
+    path = scene.artifact("synth", "cameras")
+    if scene.read_manifest("synth") is None or not path.is_file():
+        return None
+    views = json.loads(path.read_text())["views"]
+    return {
+        "c2w": {v["name"]: np.asarray(v["camera"]["c2w"], dtype=np.float64) for v in views},
+        "extent": max(v["depth_range"][1] for v in views),
+    }
+
+
+def score_against_truth(poses: dict[str, np.ndarray], truth: dict) -> dict | None:
+    """Rotation (degrees) and position errors (fractions of the true camera spread and of the
+    scene extent, the largest true depth) after a similarity alignment on the camera centres."""
+    names = sorted(n for n in poses if n in truth["c2w"])
+    if len(names) < 3:
+        return None
+    e = pose_errors(np.stack([poses[n] for n in names]), np.stack([truth["c2w"][n] for n in names]))
+    rot, pos = e["rotation_error_deg"], e["position_error"]
+    return {
+        "rotation_error_deg": float(rot.mean()), "rotation_error_max_deg": float(rot.max()),
+        "position_error_spread": float(pos.mean() / e["spread"]),
+        "position_error_max_spread": float(pos.max() / e["spread"]),
+        "position_error_extent": float(pos.mean() / truth["extent"]),
+        "alignment": {"scale": e["scale"], "rotation": e["rotation"], "translation": e["translation"],
+                      "spread": e["spread"], "extent": truth["extent"],
+                      "per_view": {n: {"rotation_error_deg": float(r), "position_error": float(p)}
+                                   for n, r, p in zip(names, rot, pos)}},
+    }
+
+
+# -- outputs ----------------------------------------------------------------------------------------
+
+def _write_outputs(w: StageWriter, scene: Scene, poses: dict[str, np.ndarray], camera: dict,
+                   files: dict[str, Path], source: str, model: str | None, extra: dict) -> list[str]:
+    """cameras.json and transforms.json for the registered views; returns the unregistered."""
+    registered = sorted(n for n in files if n in poses)
+    unregistered = sorted(n for n in files if n not in poses)
+    stage_final = scene.stage_dir("poses")
+    views = [{"name": n, "file": _final_rel(scene, w, files[n]), "c2w": poses[n].tolist()} for n in registered]
+    write_json_atomic(w.path("cameras"), {
+        "convention": CONVENTION, "source": source, "model": model,
+        "camera": camera, "views": views, "unregistered": unregistered, **extra,
+    })
+    frames = [(Path(os.path.relpath(scene.root / v["file"], stage_final)).as_posix(), poses[v["name"]]) for v in views]
+    colmap.write_transforms_json(w.path("transforms"), camera, frames)
+    return unregistered
+
+
+def _final_rel(scene: Scene, w: StageWriter, path: Path) -> str:
+    """Scene-relative path of a file, as it will be once the stage's temp folder is swapped in."""
+    try:
+        return (Path("poses") / Path(path).relative_to(w.dir())).as_posix()
+    except ValueError:
+        return scene.rel(path)
+
+
+# -- shipped poses ------------------------------------------------------------------------------------
+
+def _run_shipped(scene: Scene, cfg: PosesConfig) -> dict:
+    """Poses from the scene's own `sparse/0` (or `poses_bounds.npy`): no COLMAP run."""
+    images = {p.stem: p for p in scene.image_files()}
+    with StageWriter(scene, "poses", {**asdict(cfg), "force": False}) as w:
+        w.record_inputs(STAGES["poses"].inputs(scene))
+        extra, model_figures = {}, {}
+        if scene.sparse_dir.is_dir():
+            rec = colmap.read_model(scene.sparse_dir)
+            camera = colmap.model_camera(rec)
+            model_poses = colmap.model_poses(rec)
+            poses = {Path(n).stem: m for n, m in model_poses.items()}
+            files = images or {Path(n).stem: scene.images_dir / n for n in model_poses}
+            source, model = "sparse/0", scene.rel(scene.sparse_dir)
+            w.decide("colmap", "skipped", f"the scene ships a COLMAP model ({model}: {len(poses)} images); "
+                     "pass --force to run COLMAP anyway")
+            w.decide("sparse_model", "left out", f"not copied: later stages read the scene's own {model}")
+            model_figures = {"points3D": int(rec.num_points3D()),
+                             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
+        else:
+            c2w, hwf, near_far = colmap.read_poses_bounds(scene.poses_bounds)
+            names = sorted(images) or [p.stem for p in scene.raw_files()]
+            if len(names) != len(c2w):
+                raise RawtoolError(f"{scene.poses_bounds}: {len(c2w)} poses but {len(names)} images in "
+                                   f"{scene.images_dir if images else scene.raw_dir}; LLFF rows follow sorted image names")
+            h, wd, f = (float(x) for x in hwf[0])
+            scale = 1.0
+            if images:
+                width, height = _check_images([images[n] for n in names])
+                scale = width / wd
+                if abs(height / h - scale) > 0.01:
+                    raise RawtoolError(f"{scene.poses_bounds}: hwf {h:g}×{wd:g} has another aspect ratio than "
+                                       f"the images ({width}×{height})")
+                h, wd = height, width
+            camera = {"model": "PINHOLE", "width": int(round(wd)), "height": int(round(h)),
+                      "fx": f * scale, "fy": f * scale, "cx": wd / 2, "cy": h / 2,
+                      "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}
+            poses = dict(zip(names, c2w))
+            files = images or {n: scene.raw_dir / f"{n}.dng" for n in names}
+            source, model = "poses_bounds.npy", None
+            extra["shipped_bounds"] = {n: [float(a), float(b)] for n, (a, b) in zip(names, near_far)}
+            w.decide("colmap", "skipped", "the scene ships LLFF poses_bounds.npy; pass --force to run COLMAP anyway")
+            w.decide("intrinsics", camera["model"], f"from the LLFF hwf column (focal {f:g} px at {hwf[0][1]:g} wide"
+                     + (f", scaled ×{scale:.4g} to the {camera['width']}×{camera['height']} images)" if scale != 1 else ")")
+                     + "; no distortion")
+            w.decide("sparse_model", "left out", "the scene ships no 3D points; `bounds` uses the shipped near/far")
+        unregistered = _write_outputs(w, scene, poses, camera, files, source, model, extra)
+        if unregistered:
+            w.warn(f"{len(unregistered)} image(s) not in the shipped poses ({', '.join(unregistered)}); "
+                   "excluded from training downstream")
+        w.figures.update({"registered": len(files) - len(unregistered), "images": len(files), **model_figures})
+        return w.commit()
+
+
+# -- COLMAP ----------------------------------------------------------------------------------------------
+
+def run(scene: Scene, cfg: PosesConfig | None = None, force: bool = False, progress: bool = True) -> dict:
+    """Estimate the scene's camera poses (or read the shipped ones); returns the manifest."""
+    cfg = cfg or PosesConfig()
+    _check_config(cfg)
+    if not scene.root.is_dir():
+        raise RawtoolError(f"{scene.root}: no such scene folder")
+    shipped = scene.sparse_dir.is_dir() or scene.poses_bounds.is_file()
+    if shipped and not force:
+        return _run_shipped(scene, cfg)
+
+    files = scene.image_files()
+    use_previews = not files
+    if use_previews:
+        if not scene.raw_files():
+            raise RawtoolError(f"{scene.images_dir}: no images (and no raw/*.dng to make previews from); "
+                               "put the camera JPEGs there")
+        ingest_manifest = scene.require("ingest")
+        n_images = ingest_manifest["figures"]["frames"]
+    else:
+        n_images = len(files)
+    if n_images < MIN_IMAGES:
+        where = scene.images_dir if files else scene.raw_dir
+        raise RawtoolError(f"{where}: {n_images} image(s); poses need at least {MIN_IMAGES} overlapping views")
+    if files:
+        width, height = _check_images(files)
+
+    matcher = cfg.matcher if cfg.matcher != "auto" else (
+        "exhaustive" if n_images <= EXHAUSTIVE_MAX_IMAGES else "sequential")
+    truth = _truth(scene)
+    config = {**asdict(cfg), "force": force}
+
+    with StageWriter(scene, "poses", config) as w:
+        w.record_inputs(STAGES["poses"].inputs(scene))
+        if use_previews:
+            files = _make_previews(scene, w, progress)
+            width, height = _check_images(files)
+            w.decide("images", "previews", f"no images/*.jpg: COLMAP ran on {len(files)} sRGB previews of the "
+                     "ingested raw frames (§4.3 postprocessing, exposure at the 97th percentile), in poses/previews/")
+        else:
+            w.decide("images", "images", f"{len(files)} camera images in {scene.rel(scene.images_dir)}/")
+        if shipped:
+            w.decide("colmap", "forced", "the scene ships poses, but --force asked for a COLMAP run")
+        image_dir = files[0].parent
+        by_stem = {f.stem: f for f in files}
+        names = [f.name for f in files]
+        work = w.dir() / ".work"
+        work.mkdir()
+
+        longest = max(width, height)
+        feature_scale = min(1.0, cfg.max_image_size / longest) if cfg.max_image_size and cfg.max_image_size > 0 else 1.0
+        w.decide("camera_model", cfg.camera_model, f"one {cfg.camera_model} camera shared by all images"
+                 + (" (COLMAP's default, one radial distortion term)" if cfg.camera_model == "SIMPLE_RADIAL" else ""))
+        w.decide("matcher", matcher, (f"chosen by --matcher" if cfg.matcher != "auto" else
+                 f"{n_images} images {'≤' if matcher == 'exhaustive' else '>'} {EXHAUSTIVE_MAX_IMAGES}: "
+                 + ("every pair matched" if matcher == "exhaustive" else
+                    "neighbours in name order + keyframe loop closure (every 10th image; no vocabulary tree offline)")))
+        w.decide("feature_size", round(longest * feature_scale),
+                 f"SIFT on images downscaled to {round(longest * feature_scale)} px (longest side of {width}×{height}); "
+                 "keypoints scaled back, intrinsics in full-size pixels" if feature_scale < 1 else
+                 f"SIFT at full size ({width}×{height})")
+
+        features: dict = {}
+        attempts, best = [], None  # best: ((registered, -reprojection error), model, attempt number)
+        need = int(np.ceil(cfg.min_registered * len(files) - 1e-9))
+        for k in range(cfg.attempts):
+            record, rec = _attempt(k, cfg, image_dir, names, matcher, work, features, truth)
+            attempts.append(record)
+            key = (record["registered"], -(record["mean_reprojection_error_px"] or 0.0))
+            if rec is not None and (best is None or key > best[0]):
+                best = (key, rec, k + 1)
+            _say(progress, f"attempt {k + 1}/{cfg.attempts} (seed {record['seed']}, {_describe(record['options'])}): "
+                 f"{record['registered']}/{len(files)} registered"
+                 + (f", {record['mean_reprojection_error_px']:.2f} px" if rec is not None else f" ({record['failure']})")
+                 + f", {record['seconds']:.1f} s")
+            if best is not None and best[0][0] >= need:
+                break
+        if best is None or best[0][0] < need:
+            raise PosesFailed(_failure_message(scene, attempts, len(files), need, features), attempts)
+        best_key, best, best_attempt = best
+
+        colmap.write_model(best, w.path("sparse"))
+        shutil.rmtree(work)
+        poses = {Path(n).stem: m for n, m in colmap.model_poses(best).items()}
+        camera = colmap.model_camera(best)
+        extra = {"feature_scale": feature_scale}
+        score = score_against_truth(poses, truth) if truth is not None else None
+        if score:
+            extra["truth_alignment"] = score["alignment"]
+        unregistered = _write_outputs(w, scene, poses, camera, by_stem, "colmap", "poses/sparse/0", extra)
+        if unregistered:
+            w.warn(f"{_final_rel(scene, w, image_dir)}: COLMAP could not register {len(unregistered)} of {len(files)} images "
+                   f"({', '.join(by_stem[n].name for n in unregistered)}); excluded from training downstream")
+        w.decide("attempts", attempts, f"{len(attempts)} attempt(s); kept attempt {best_attempt} "
+                 f"({best_key[0]}/{len(files)} registered, {-best_key[1]:.3f} px), "
+                 f"{need}/{len(files)} required (--min-registered {cfg.min_registered:g})")
+        if unregistered:
+            w.decide("unregistered", unregistered, f"{len(unregistered)} image(s) COLMAP could not register: "
+                     "listed in cameras.json, left out of transforms.json and of training")
+        w.timings.update({f"attempt_{a['attempt']}_s": a["seconds"] for a in attempts})
+        w.figures.update({
+            "registered": best_key[0], "images": len(files), "attempts": len(attempts),
+            "mean_reprojection_error_px": -best_key[1], "points3D": int(best.num_points3D()),
+            "focal_px": camera["fx"],
+        })
+        if score:
+            w.figures.update({k: v for k, v in score.items() if k != "alignment"})
+        elif truth is None:
+            w.decide("ground_truth", None, "no synth ground truth: pose errors not measured")
+        return w.commit()
+
+
+def _attempt(k: int, cfg: PosesConfig, image_dir: Path, names: list[str], matcher: str, work: Path,
+             features: dict, truth: dict | None):
+    """One mapping attempt (0-based `k`): features and matches (reused while the SIFT options
+    stay the same), then incremental mapping. Returns (the attempt's record, model or None)."""
+    seed = cfg.seed + k
+    opts = attempt_options(cfg, k)
+    feature_opts = {o: opts[o] for o in colmap.FEATURE_OPTIONS if o in opts}
+    fkey = json.dumps(feature_opts, sort_keys=True)
+    record = {"attempt": k + 1, "seed": seed, "options": opts}
+    t0 = time.perf_counter()
+    if fkey not in features:
+        db = work / f"database_{len(features)}.db"
+        colmap.extract_features(db, image_dir, names, cfg.camera_model, cfg.max_image_size, feature_opts)
+        t1 = time.perf_counter()
+        pairs = colmap.match_features(db, names, matcher, seed, work)
+        features[fkey] = {"path": db, "match_seed": seed, "first_attempt": k + 1, "pairs": pairs}
+        record.update(extract_s=round(t1 - t0, 3), match_s=round(time.perf_counter() - t1, 3), features="new")
+    else:
+        record.update(extract_s=0.0, match_s=0.0, features=f"reused from attempt {features[fkey]['first_attempt']}")
+    db = features[fkey]
+    record.update(match_seed=db["match_seed"], verified_pairs=db["pairs"])
+    t2 = time.perf_counter()
+    rec = colmap.map_incremental(db["path"], image_dir, work / f"attempt_{k + 1}", seed, opts) if db["pairs"] else None
+    record["map_s"] = round(time.perf_counter() - t2, 3)
+    record["seconds"] = round(time.perf_counter() - t0, 3)
+    record["registered"] = int(rec.num_reg_images()) if rec is not None else 0
+    record["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error()) if rec is not None else None
+    record["points3D"] = int(rec.num_points3D()) if rec is not None else 0
+    if rec is None:
+        record["failure"] = "no verified image pairs" if not db["pairs"] else "no model (no good initial image pair)"
+    elif truth is not None:
+        score = score_against_truth({Path(n).stem: m for n, m in colmap.model_poses(rec).items()}, truth)
+        record.update({key: v for key, v in (score or {}).items() if key != "alignment"})
+    return record, rec
+
+
+def _describe(opts: dict) -> str:
+    return "COLMAP defaults" if not opts else ", ".join(f"{k}={v:g}" for k, v in opts.items())
+
+
+def _failure_message(scene: Scene, attempts: list, n: int, need: int, features: dict) -> str:
+    counts = ", ".join(f"attempt {a['attempt']}: {a['registered']}" for a in attempts)
+    where = scene.images_dir if scene.image_files() else scene.raw_dir
+    if all(d["pairs"] == 0 for d in features.values()):
+        return (f"{where}: no two of the {n} images overlap (COLMAP verified no image pair in {len(attempts)} "
+                "attempt(s)); the views must show the same scene from nearby viewpoints")
+    best = max(a["registered"] for a in attempts)
+    if best >= MIN_IMAGES:
+        hint = (f"pass --min-registered {math.floor(100 * best / n) / 100:.2f} to keep the best model and train without the other "
+                f"{n - best} image(s), or --attempts {len(attempts) + 5} to try more seeds")
+    else:
+        hint = ("try --option all:init_min_num_inliers=15 --option all:init_min_tri_angle=2 --attempts 10, "
+                "or sharper / brighter images (a larger --max-image-size)")
+    return f"{where}: only {best}/{n} images registered, {need} required ({counts}); {hint}"

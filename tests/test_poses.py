@@ -1,0 +1,361 @@
+"""`rawtool poses` with real pycolmap runs (CPU): synthetic scenes against ground truth, the retry
+path on the dark preset, real photos, shipped poses, exports and bad input.
+
+COLMAP runs once per scene (session fixtures, shared with test_bounds.py); scenes are small
+(12 views of 240×180, real photos downscaled for SIFT) to keep the suite fast on 2 cores.
+"""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import make_scene, shared_data
+from rawtool import geometry as g
+from rawtool.cli import main
+from rawtool.io import colmap
+from rawtool.io.images import write_jpeg, write_png
+from rawtool.scene import Scene
+from rawtool.stages import bounds, ingest
+from rawtool.stages import poses as stage
+from rawtool.synth.cameras import forward_facing_cameras
+
+DARK_FORCED_FAILURE = {"1": {"init_min_num_inliers": 100000}}  # attempt 1 cannot find an initial pair
+
+
+def run_cli(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_one_line_error(result, *needles):
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rawtool: error: "), result.stderr
+    assert "Traceback" not in result.output
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def assert_nothing_written(root):
+    assert not (root / "poses").exists()
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]
+
+
+def copy_images(src, scene_root, pattern="*"):
+    (scene_root / "images").mkdir(parents=True)
+    for f in sorted(src.glob(pattern)):
+        shutil.copy(f, scene_root / "images" / f.name)
+    return Scene(scene_root)
+
+
+# -- shared fixtures (test_bounds.py imports them) -------------------------------------------------
+# A session fixture imported into a second module gets a second cache there; `_once` keeps one
+# COLMAP run per scene for the whole session.
+_RUNS: dict = {}
+
+
+def _once(key, make):
+    if key not in _RUNS:
+        _RUNS[key] = make()
+    return _RUNS[key]
+
+
+@pytest.fixture(scope="session")
+def demo_posed(tmp_path_factory):
+    """The demo preset with 12 views, posed with the sequential matcher (forced)."""
+    def make():
+        scene = make_scene(tmp_path_factory.mktemp("demo_poses"), "demo", views=12)
+        return scene, stage.run(scene, stage.PosesConfig(matcher="sequential"), progress=False)
+
+    return _once("demo", make)
+
+
+@pytest.fixture(scope="session")
+def dark_posed(tmp_path_factory):
+    """The dark preset with 16 views; attempt 1 is made to fail for real, 40 % must register
+    (the 1/30 s half of the views does; the 1/120 s half is too noisy for SIFT)."""
+    scene = make_scene(tmp_path_factory.mktemp("dark_poses"), "dark", views=16)
+    cfg = stage.PosesConfig(min_registered=0.4, options=DARK_FORCED_FAILURE)
+    return scene, stage.run(scene, cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def fern_posed(tmp_path_factory):
+    """LLFF fern at 1/8 size (504×378), without its poses_bounds.npy (so COLMAP runs)."""
+    src = shared_data("multiview", "llff_fern")
+
+    def make():
+        scene = copy_images(src / "images_8", tmp_path_factory.mktemp("fern") / "fern")
+        return scene, stage.run(scene, progress=False), src / "poses_bounds.npy"
+
+    return _once("fern", make)
+
+
+# -- synthetic scenes against ground truth -------------------------------------------------------------
+
+def test_demo_registers_all_views_accurately(demo_posed):
+    scene, m = demo_posed
+    f = m["figures"]
+    assert f["registered"] == f["images"] == 12
+    assert f["rotation_error_max_deg"] < 0.5
+    assert f["position_error_spread"] < 0.01 and f["position_error_max_spread"] < 0.02
+    assert f["mean_reprojection_error_px"] < 1.0
+    attempt = m["decisions"]["attempts"]["value"][0]
+    assert attempt["seed"] == 0 and attempt["options"] == {} and attempt["registered"] == 12
+    assert attempt["seconds"] > 0 and attempt["rotation_error_deg"] == f["rotation_error_deg"]
+    assert m["decisions"]["matcher"]["value"] == "sequential" and "--matcher" in m["decisions"]["matcher"]["why"]
+    assert m["decisions"]["camera_model"]["value"] == "SIMPLE_RADIAL"
+    assert m["timings"]["attempt_1_s"] == attempt["seconds"]
+    assert not m["warnings"]
+
+
+def test_outputs_agree_with_each_other_and_the_model(demo_posed):
+    scene, _ = demo_posed
+    rec = colmap.read_model(scene.artifact("poses", "sparse"))
+    assert rec.num_reg_images() == 12
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert cams["source"] == "colmap" and cams["model"] == "poses/sparse/0" and cams["unregistered"] == []
+    model = colmap.model_poses(rec)
+    for v in cams["views"]:
+        np.testing.assert_allclose(v["c2w"], model[v["name"] + ".jpg"], atol=1e-9)
+        assert (scene.root / v["file"]).is_file()
+    tf = json.loads(scene.artifact("poses", "transforms").read_text())
+    assert tf["w"] == 240 and tf["h"] == 180 and tf["fl_x"] == cams["camera"]["fx"] and tf["k1"] == cams["camera"]["k1"]
+    for frame, v in zip(tf["frames"], cams["views"]):
+        assert (scene.stage_dir("poses") / frame["file_path"]).resolve() == (scene.root / v["file"]).resolve()
+        gl = np.asarray(frame["transform_matrix"])
+        cv = np.asarray(v["c2w"])
+        np.testing.assert_allclose(gl[:3, 0], cv[:3, 0])  # right
+        np.testing.assert_allclose(gl[:3, 1], -cv[:3, 1])  # up = -down
+        np.testing.assert_allclose(gl[:3, 2], -cv[:3, 2])  # back = -forward
+        np.testing.assert_allclose(gl[:3, 3], cv[:3, 3])
+    assert not (scene.stage_dir("poses") / ".work").exists()
+
+
+def test_dark_preset_retries_after_a_real_failure(dark_posed):
+    scene, m = dark_posed
+    attempts = m["decisions"]["attempts"]["value"]
+    first = attempts[0]
+    assert first["registered"] == 0 and first["failure"].startswith("no model")
+    assert first["options"]["init_min_num_inliers"] == 100000 and first["seconds"] > 0
+    assert len(attempts) >= 2 and [a["seed"] for a in attempts] == list(range(len(attempts)))
+    assert attempts[1]["options"]["init_min_tri_angle"] == 4.0  # relaxed on the retry
+    assert attempts[1]["features"] == "reused from attempt 1"
+    last = attempts[-1]
+    assert last["registered"] >= 7 and m["figures"]["registered"] == max(a["registered"] for a in attempts)
+    for a in attempts:
+        assert {"seed", "options", "registered", "mean_reprojection_error_px", "seconds", "match_seed"} <= set(a)
+    assert "rotation_error_deg" in last  # scored against the ground truth per attempt
+    # the dark fast-shutter JPEGs do not register: listed, warned about, left out of transforms.json
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    tf = json.loads(scene.artifact("poses", "transforms").read_text())
+    assert len(cams["unregistered"]) == 16 - m["figures"]["registered"] > 0
+    assert len(m["warnings"]) == 1 and "excluded from training" in m["warnings"][0]
+    assert all(f"{n}.jpg" in m["warnings"][0] for n in cams["unregistered"])
+    assert len(tf["frames"]) == len(cams["views"]) == m["figures"]["registered"]
+    assert m["decisions"]["unregistered"]["value"] == cams["unregistered"]
+
+
+def test_failure_after_all_attempts_is_one_line_and_keeps_the_previous_model(dark_posed):
+    scene, before = dark_posed
+    r = run_cli("poses", scene.root, "-q", "--attempts", 2, "--option", "all:init_min_num_inliers=100000")
+    assert_one_line_error(r, "registered", "attempt 1: 0, attempt 2: 0", "--option")
+    after = json.loads((scene.stage_dir("poses") / "manifest.json").read_text())
+    assert after == before
+    assert not [p for p in scene.root.iterdir() if p.name.startswith(".")]
+
+
+def test_previews_from_raw_frames_when_a_scene_has_no_jpegs(tmp_path):
+    scene = make_scene(tmp_path / "s", "demo", views=8)
+    shutil.rmtree(scene.images_dir)
+    r = run_cli("poses", scene.root)
+    assert_one_line_error(r, "run `rawtool ingest")
+    ingest.run(scene, progress=False)
+    m = stage.run(scene, stage.PosesConfig(attempts=2), progress=False)
+    assert m["decisions"]["images"]["value"] == "previews"
+    assert m["figures"]["registered"] == 8 and m["figures"]["rotation_error_max_deg"] < 1.0
+    assert list(m["inputs"]) == ["ingest/manifest.json"]
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert cams["views"][0]["file"] == "poses/previews/view_000.jpg"
+    assert (scene.root / cams["views"][0]["file"]).is_file()
+    assert scene.state("poses")[0] == "done"
+
+
+# -- real photos ------------------------------------------------------------------------------------------
+
+def test_sceaux_castle_registers_all_11_images(tmp_path):
+    scene = copy_images(shared_data("multiview", "sceaux_castle", "images"), tmp_path / "sceaux")
+    m = stage.run(scene, stage.PosesConfig(max_image_size=800), progress=False)
+    assert m["figures"]["registered"] == m["figures"]["images"] == 11
+    assert m["decisions"]["matcher"]["value"] == "exhaustive"
+    assert m["decisions"]["feature_size"]["value"] == 800
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert cams["camera"]["width"] > 2000 and cams["feature_scale"] < 0.3  # intrinsics at full size
+    assert m["decisions"]["ground_truth"]["value"] is None
+
+
+def test_fern_camera_centres_agree_with_llff(fern_posed):
+    scene, m, reference = fern_posed
+    assert m["figures"]["registered"] == 20
+    ref_c2w, hwf, _ = colmap.read_poses_bounds(reference)
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert [v["name"] for v in cams["views"]] == [f"image{i:03d}" for i in range(20)]  # LLFF rows: name order
+    est = np.stack([np.asarray(v["c2w"]) for v in cams["views"]])
+    e = g.pose_errors(est, ref_c2w)
+    assert e["position_error"].max() / e["spread"] < 0.02
+    assert e["rotation_error_deg"].max() < 1.0
+    assert cams["camera"]["fx"] * 8 == pytest.approx(hwf[0, 2], rel=0.05)  # images_8: 1/8 of LLFF's focal
+
+
+# -- shipped poses ----------------------------------------------------------------------------------------
+
+def test_shipped_sparse_model_skips_colmap(demo_posed, tmp_path):
+    src, _ = demo_posed
+    scene = copy_images(src.images_dir, tmp_path / "shipped")
+    shutil.copytree(src.artifact("poses", "sparse"), scene.sparse_dir)
+    r = run_cli("poses", scene.root, "--json")
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.output)
+    assert m["decisions"]["colmap"]["value"] == "skipped" and "--force" in m["decisions"]["colmap"]["why"]
+    assert m["decisions"]["sparse_model"]["value"] == "left out"
+    assert not scene.artifact("poses", "sparse").exists()
+    assert m["figures"]["registered"] == 12 and "sparse/0/images.bin" in m["inputs"]
+    cams = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert cams["model"] == "sparse/0"
+    b = bounds.run(scene)
+    assert b["decisions"]["source"]["value"] == "sparse/0" and b["figures"]["views"] == 12
+    assert scene.artifact("bounds", "poses_bounds").is_file()
+    (scene.images_dir / "view_000.jpg").write_bytes((scene.images_dir / "view_001.jpg").read_bytes())
+    assert scene.state("poses")[0] == "stale"
+
+
+def test_shipped_poses_bounds_only(tmp_path):
+    """A RawNeRF-style scene with only poses_bounds.npy: poses and bounds come from it."""
+    scene = Scene(tmp_path / "llff")
+    scene.images_dir.mkdir(parents=True)
+    cams = forward_facing_cameras(4, 80, 60)
+    c2w = np.stack([c.c2w for c in cams])
+    colmap.write_poses_bounds(scene.poses_bounds, c2w, np.tile([2.0, 9.0], (4, 1)), 600, 800, 700.0)
+    for i in range(4):
+        write_png(scene.images_dir / f"im{i}.png", np.zeros((60, 80, 3), np.uint8))
+    m = stage.run(scene, progress=False)
+    assert m["decisions"]["colmap"]["value"] == "skipped" and m["figures"]["registered"] == 4
+    out = json.loads(scene.artifact("poses", "cameras").read_text())
+    assert out["camera"]["fx"] == pytest.approx(70.0) and out["camera"]["width"] == 80
+    np.testing.assert_allclose(out["views"][2]["c2w"], c2w[2], atol=1e-12)
+    assert out["shipped_bounds"]["im3"] == [2.0, 9.0]
+
+
+# -- exports in their consumers' conventions ------------------------------------------------------------------
+
+def test_poses_bounds_loads_as_llff_does(tmp_path):
+    # camera at (1, 2, 3) looking along world +x with world +z up (OpenCV c2w columns right, down, forward)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=float)
+    c2w[:3, 3] = [1, 2, 3]
+    colmap.write_poses_bounds(tmp_path / "pb.npy", c2w[None], np.array([[0.5, 20.0]]), 480, 640, 500.0)
+    rows = np.load(tmp_path / "pb.npy")
+    assert rows.shape == (1, 17)
+    # LLFF's load_llff_data: reshape to 3×5, then [x, y, z] = [down, right, back] → [right, up, back] (OpenGL)
+    p = rows[:, :15].reshape(-1, 3, 5)
+    bds = rows[:, 15:]
+    p = np.concatenate([p[:, :, 1:2], -p[:, :, 0:1], p[:, :, 2:]], 2)
+    np.testing.assert_allclose(p[0, :, 0], [0, -1, 0])  # right: world -y (looking along +x, z up)
+    np.testing.assert_allclose(p[0, :, 1], [0, 0, 1])  # up: world +z
+    np.testing.assert_allclose(-p[0, :, 2], [1, 0, 0])  # viewing direction: world +x
+    np.testing.assert_allclose(p[0, :, 3], [1, 2, 3])
+    np.testing.assert_allclose(p[0, :, 4], [480, 640, 500])
+    np.testing.assert_allclose(bds[0], [0.5, 20.0])
+    back, hwf, nf = colmap.read_poses_bounds(tmp_path / "pb.npy")
+    np.testing.assert_allclose(back[0], c2w, atol=1e-12)
+
+
+def test_transforms_json_loads_as_nerfstudio_does(tmp_path):
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=float)
+    camera = {"model": "OPENCV", "width": 64, "height": 48, "fx": 50.0, "fy": 51.0, "cx": 32.0, "cy": 24.0,
+              "k1": 0.01, "k2": 0.0, "p1": 0.0, "p2": 0.0}
+    colmap.write_transforms_json(tmp_path / "transforms.json", camera, [("../images/a.jpg", c2w)])
+    tf = json.loads((tmp_path / "transforms.json").read_text())
+    assert (tf["fl_x"], tf["fl_y"], tf["cx"], tf["cy"], tf["w"], tf["h"], tf["k1"]) == (50.0, 51.0, 32.0, 24.0, 64, 48, 0.01)
+    m = np.asarray(tf["frames"][0]["transform_matrix"])
+    # nerfstudio: OpenGL camera axes; a camera looks along -Z (its third column negated)
+    np.testing.assert_allclose(-m[:3, 2], [1, 0, 0])
+    np.testing.assert_allclose(m[:3, 1], [0, 0, 1])
+    np.testing.assert_allclose(m[:3, 0], [0, -1, 0])
+
+
+def test_sequential_pairs_cover_neighbours_and_close_loops():
+    pairs = colmap.sequential_pairs(120, overlap=5, loop_period=10)
+    assert all(i < j for i, j in pairs) and len(set(pairs)) == len(pairs)
+    assert (0, 5) in pairs and (0, 6) not in pairs and (0, 8) in pairs  # neighbours, then quadratic offsets
+    assert (0, 110) in pairs and (30, 100) in pairs  # keyframe loop closure
+    assert len(pairs) < 120 * 119 / 2 / 4
+
+
+# -- options and bad input --------------------------------------------------------------------------------
+
+def test_option_parsing():
+    assert stage.parse_options(["1:init_min_num_inliers=50", "sift_peak_threshold=0.004"]) == {
+        "1": {"init_min_num_inliers": 50}, "all": {"sift_peak_threshold": 0.004}}
+    cfg = stage.PosesConfig(options={"2": {"init_min_tri_angle": 1.0}})
+    assert stage.attempt_options(cfg, 0) == {}
+    assert stage.attempt_options(cfg, 1)["init_min_tri_angle"] == 1.0
+    assert stage.attempt_options(cfg, 9) == stage.RELAXATION[-1]
+    for bad in ("nonsense=1", "x:init_min_num_inliers=1", "init_min_num_inliers=many", "init_min_num_inliers"):
+        with pytest.raises(stage.RawtoolError):
+            stage.parse_options([bad])
+
+
+def test_help():
+    for cmd in ("poses", "bounds"):
+        r = run_cli(cmd, "--help")
+        assert r.exit_code == 0 and "Usage" in r.output
+
+
+def noise_image(seed, w=160, h=120):
+    return (np.random.default_rng(seed).uniform(0, 255, (h, w, 3))).astype(np.uint8)
+
+
+def test_fewer_than_three_images(tmp_path):
+    root = tmp_path / "two"
+    (root / "images").mkdir(parents=True)
+    for i in range(2):
+        write_jpeg(root / "images" / f"{i}.jpg", noise_image(i))
+    assert_one_line_error(run_cli("poses", root), "2 image(s)", "at least 3")
+    assert_nothing_written(root)
+
+
+def test_unreadable_image(tmp_path):
+    root = tmp_path / "broken"
+    (root / "images").mkdir(parents=True)
+    for i in range(3):
+        write_jpeg(root / "images" / f"{i}.jpg", noise_image(i))
+    (root / "images" / "1.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    assert_one_line_error(run_cli("poses", root), "1.jpg", "unreadable")
+    assert_nothing_written(root)
+    good = (root / "images" / "2.jpg").read_bytes()
+    (root / "images" / "1.jpg").write_bytes(good[: len(good) // 2])  # truncated: decodes to grey
+    assert_one_line_error(run_cli("poses", root), "1.jpg", "unreadable", "Premature end")
+    assert_nothing_written(root)
+
+
+def test_images_without_overlap(tmp_path):
+    root = tmp_path / "apart"
+    (root / "images").mkdir(parents=True)
+    for i in range(3):
+        write_jpeg(root / "images" / f"{i}.jpg", noise_image(10 + i))
+    assert_one_line_error(run_cli("poses", root, "-q", "--attempts", 2), "no two of the 3 images overlap")
+    assert_nothing_written(root)
+    # a shipped model does not stop --force from running COLMAP (and failing the same way)
+    (root / "sparse" / "0").mkdir(parents=True)
+    assert_one_line_error(run_cli("poses", root, "-q", "--attempts", 1, "--force"), "overlap")
+    assert not (root / "poses").exists()
+
+
+def test_no_images_at_all(tmp_path):
+    (tmp_path / "empty").mkdir()
+    assert_one_line_error(run_cli("poses", tmp_path / "empty"), "no images")
+    assert_one_line_error(run_cli("poses", tmp_path / "missing"), "no such scene folder")
