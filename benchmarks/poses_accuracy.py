@@ -6,9 +6,8 @@ registered images, reprojection error, rotation error and camera-position error 
 similarity alignment, seconds for extraction / matching / mapping) and the bounds against the
 true depth range of the visible geometry.
 
-The dark preset's 1/120 s views are too noisy for SIFT on their JPEGs; by default the benchmark
-accepts half the views there (`--dark-min-registered 0.5`) so that a model is kept. With
-`--dark-min-registered 1` every attempt runs and fails, and the rows still print.
+`--dark-min-registered` lowers the share of the dark preset's views that must register (for
+darker variants whose fast-shutter JPEGs defeat SIFT); a run that fails still prints its rows.
 
     python benchmarks/poses_accuracy.py [--presets demo dark] [--views N] [--keep DIR]
 """
@@ -67,8 +66,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["demo", "dark"], choices=sorted(synth.PRESETS))
     ap.add_argument("--views", type=int, help="override the presets' number of views")
-    ap.add_argument("--dark-min-registered", type=float, default=0.5,
-                    help="share of the dark preset's views that must register (default 0.5)")
+    ap.add_argument("--dark-min-registered", type=float, default=1.0,
+                    help="share of the dark preset's views that must register (default 1: all)")
     ap.add_argument("--keep", type=Path, help="write the scenes here (default: a temp folder, removed)")
     args = ap.parse_args()
     root = args.keep or Path(tempfile.mkdtemp(prefix="rawtool-poses-bench-"))

@@ -79,14 +79,24 @@ def spread(centres) -> float:
 def pose_errors(c2w_est, c2w_true) -> dict:
     """Errors of estimated poses against the truth after the best similarity alignment.
 
-    The similarity is fitted on the camera centres (Umeyama), which fixes COLMAP's arbitrary
-    frame and scale. Returns a dict: `scale`, `rotation` (3×3 list), `translation` (list) of the
-    alignment est → true; per camera `rotation_error_deg` and `position_error` (metres of the
-    true frame); `spread` (diameter of the true centres).
+    The similarity (Umeyama) fixes COLMAP's arbitrary frame and scale. It is fitted on the
+    camera centres and, so that the orientations count as much as the positions, on points one
+    camera spread along each camera's three axes (their scale taken from a first fit on the
+    centres alone: forward-facing centres are nearly coplanar and pin the rotation poorly).
+    Returns a dict: `scale`, `rotation` (3×3 list), `translation` (list) of the alignment est →
+    true; per camera `rotation_error_deg` and `position_error` (metres of the true frame);
+    `spread` (diameter of the true centres).
     """
     c2w_est = np.asarray(c2w_est, dtype=np.float64)
     c2w_true = np.asarray(c2w_true, dtype=np.float64)
-    scale, rot, trans = umeyama_similarity(c2w_est[:, :3, 3], c2w_true[:, :3, 3])
+    scale, _, _ = umeyama_similarity(c2w_est[:, :3, 3], c2w_true[:, :3, 3])
+    reach = spread(c2w_true[:, :3, 3])
+
+    def axis_points(c2w, length):
+        ends = c2w[:, None, :3, 3] + length * np.swapaxes(c2w[:, :3, :3], 1, 2)
+        return np.concatenate([c2w[:, :3, 3], ends.reshape(-1, 3)])
+
+    scale, rot, trans = umeyama_similarity(axis_points(c2w_est, reach / scale), axis_points(c2w_true, reach))
     aligned = transform_c2w(c2w_est, scale, rot, trans)
     return {
         "scale": scale,

@@ -71,7 +71,8 @@ def test_pose_errors_are_zero_for_a_similar_copy_and_measure_perturbations():
     assert e["spread"] == pytest.approx(g.spread(cams[:, :3, 3]))
     est[0, :3, :3] = est[0, :3, :3] @ axis_angle([0, 1, 0], 2.0)
     e = g.pose_errors(est, cams)
-    assert e["rotation_error_deg"][0] == pytest.approx(2.0, abs=1e-6) and e["rotation_error_deg"][1:].max() < 1e-6
+    # the fit includes orientations, so one perturbed camera of 12 moves it a little
+    assert e["rotation_error_deg"][0] == pytest.approx(2.0, abs=0.2) and e["rotation_error_deg"][1:].max() < 0.2
 
 
 def test_camera_depths_are_z_in_the_camera_frame():

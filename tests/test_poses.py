@@ -74,9 +74,10 @@ def demo_posed(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def dark_posed(tmp_path_factory):
-    """The dark preset with 16 views; attempt 1 is made to fail for real, 40 % must register
-    (the 1/30 s half of the views does; the 1/120 s half is too noisy for SIFT)."""
-    scene = make_scene(tmp_path_factory.mktemp("dark_poses"), "dark", views=16)
+    """The dark preset with 16 views, darkened to brightness 0.15; attempt 1 is made to fail for
+    real, 40 % must register (the 1/30 s half of the views does; the 1/120 s half is too noisy
+    for SIFT at that brightness)."""
+    scene = make_scene(tmp_path_factory.mktemp("dark_poses"), "dark", views=16, brightness=0.15)
     cfg = stage.PosesConfig(min_registered=0.4, options=DARK_FORCED_FAILURE)
     return scene, stage.run(scene, cfg, progress=False)
 

@@ -59,7 +59,7 @@ class SynthConfig:
 PRESETS = {
     "demo": SynthConfig(),
     "dark": SynthConfig(
-        views=32, shutters=[1 / 30, 1 / 120], iso=3200, brightness=0.15, emitters=3,
+        views=32, shutters=[1 / 30, 1 / 120], iso=3200, brightness=0.3, emitters=3,
         hot_pixels=20, saturated_row=True, miscalibration=[0.89, 0.93, 0.75], jpeg_blur=1.5,
     ),
     "360": SynthConfig(views=32, layout="360"),
