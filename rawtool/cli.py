@@ -22,7 +22,8 @@ class RawtoolGroup(click.Group):
             click.echo(f"rawtool: error: {e.message}", err=True)
             sys.exit(e.exit_code)
         except KeyboardInterrupt:
-            click.echo("rawtool: interrupted; the previous state of the scene is intact", err=True)
+            click.echo("rawtool: interrupted; the previous state of the scene is intact "
+                       "(rerun the command to resume training)", err=True)
             sys.exit(130)
 
 
@@ -218,3 +219,51 @@ def bounds(scene, percentiles, near, far, tighten, max_error, min_track_length, 
                              tighten=tighten, max_error=max_error, min_track_length=min_track_length, layout=layout)
     manifest = stage.run(Scene(scene), cfg)
     click.echo(json.dumps(manifest, indent=2)) if as_json else summarise(manifest)
+
+
+@main.command()
+@scene_arg
+@click.option("--steps", type=int, default=3000, show_default=True, help="Training steps (the schedule's length).")
+@click.option("--time-budget", type=float, default=150.0, show_default=True,
+              help="Seconds of training; the schedule ends with the budget (0: steps only).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Torch device.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (reproducible with --time-budget 0).")
+@click.option("--mode", type=click.Choice(["raw", "ldr"]), default="raw", show_default=True,
+              help="raw: RawNeRF on the raw data; ldr: the LDR-NeRF baseline on postprocessed sRGB images.")
+@click.option("--regulariser", type=click.Choice(["weight_variance", "distortion", "none"]),
+              default="weight_variance", show_default=True, help="Weight regulariser (supplement §3.2).")
+@click.option("--regulariser-weight", type=float, default=1e-2, show_default=True,
+              help="Its weight relative to the rendering loss (1e-2 … 1e-1).")
+@click.option("--regulariser-anneal", type=float, default=0.0, show_default=True,
+              help="Fraction of training over which the weight ramps 0 → 1 (0: constant).")
+@click.option("--holdout-every", type=int, default=8, show_default=True, help="Hold out every N-th view.")
+@click.option("--holdout", multiple=True, help="Hold out this view (repeatable; overrides --holdout-every).")
+@click.option("--eval-every", "eval_every_s", type=float, default=30.0, show_default=True,
+              help="Training seconds between held-out evaluations.")
+@quiet_opt
+def train(scene, steps, time_budget, device, seed, mode, regulariser, regulariser_weight, regulariser_anneal,
+          holdout_every, holdout, eval_every_s, quiet):
+    """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in SCENE/train/."""
+    from rawtool.stages import train as stage
+
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RawtoolError("--device cuda: torch sees no CUDA device here; use --device cpu")
+    opts = stage.TrainOptions(steps=steps, time_budget=time_budget or None, device=device, seed=seed, mode=mode,
+                              regulariser=regulariser, regulariser_weight=regulariser_weight,
+                              regulariser_anneal=regulariser_anneal, holdout_every=holdout_every,
+                              holdout=list(holdout), eval_every_s=eval_every_s)
+    summarise(stage.run(Scene(scene), opts, progress=not quiet))
+
+
+@main.command()
+@scene_arg
+def report(scene):
+    """Plot error against run time of SCENE's training (train/report.png) and print a table."""
+    from rawtool.stages import report as stage
+
+    png, text = stage.run(Scene(scene))
+    click.echo(text)
+    click.echo(f"plot: {png}")

@@ -37,6 +37,7 @@ from rawtool import __version__
 from rawtool.errors import RawtoolError
 
 MANIFEST = "manifest.json"
+RESUME_KEY = ".resume_key"
 SCHEMA = 1
 RAW_SUFFIXES = (".dng",)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -67,6 +68,11 @@ ARTIFACTS = {
     "bounds": {
         "bounds": "bounds.json",
         "poses_bounds": "poses_bounds.npy",
+    },
+    "train": {
+        "checkpoint": "checkpoint.pt",
+        "metrics": "metrics.csv",
+        "report": "report.png",
     },
 }
 
@@ -238,10 +244,10 @@ class Scene:
         return out
 
 
-def _manifest_input(stage: str) -> Callable[[Scene], list[Path]]:
+def _manifests_input(*stages: str) -> Callable[[Scene], list[Path]]:
     def inputs(scene: Scene) -> list[Path]:
-        p = scene.stage_dir(stage) / MANIFEST
-        return [p] if p.is_file() else []
+        paths = (scene.stage_dir(stage) / MANIFEST for stage in stages)
+        return [p for p in paths if p.is_file()]
 
     return inputs
 
@@ -254,7 +260,7 @@ def _raw_inputs(scene: Scene) -> list[Path]:
 def _poses_inputs(scene: Scene) -> list[Path]:
     """The camera images (or, without any, the ingest manifest its previews come from) and
     any poses the scene ships."""
-    files = scene.image_files() or _manifest_input("ingest")(scene)
+    files = scene.image_files() or _manifests_input("ingest")(scene)
     if scene.sparse_dir.is_dir():
         files += sorted(p for p in scene.sparse_dir.iterdir() if p.is_file())
     if scene.poses_bounds.is_file():
@@ -270,9 +276,11 @@ STAGES: dict[str, StageSpec] = {
         StageSpec("ingest", "DNG + EXIF → normalised Bayer data + metadata", _raw_inputs),
         StageSpec("poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", _poses_inputs),
         StageSpec("bounds", "near/far per image and scene, scene normalisation",
-                  _manifest_input("poses"), upstream=("poses",)),
+                  _manifests_input("poses"), upstream=("poses",)),
+        StageSpec("train", "RawNeRF (or the LDR baseline) trained on the scene",
+                  _manifests_input("ingest", "poses", "bounds"), upstream=("ingest", "poses", "bounds")),
         StageSpec("tonemap", "postprocessed sRGB previews (supplement §4.3)",
-                  _manifest_input("ingest"), upstream=("ingest",)),
+                  _manifests_input("ingest"), upstream=("ingest",)),
     )
 }
 
@@ -282,7 +290,10 @@ class StageWriter:
     """Collects a stage's outputs in temp folders and swaps them in on `commit`.
 
     `targets` are folder names relative to the scene root that the stage replaces as a
-    whole (its own folder, and for `synth` also `raw` and `images`).
+    whole (its own folder, and for `synth` also `raw` and `images`). With a `resume_key`
+    (a string naming the run: its options and inputs), the temp folder of an interrupted run
+    with the same key is kept, and kept again if this run is interrupted, so that long work
+    continues where it stopped (`resumed` tells); a different key starts afresh.
     """
 
     scene: Scene
@@ -294,6 +305,7 @@ class StageWriter:
     figures: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     inputs: dict = field(default_factory=dict)
+    resume_key: str | None = None
 
     def __post_init__(self):
         self.targets = (self.stage,) + tuple(t for t in self.targets if t != self.stage)
@@ -303,9 +315,13 @@ class StageWriter:
         self._tmp = {}
         for t in self.targets:
             tmp = self.scene.root / f".{t}.partial"
-            if tmp.exists():
+            key = tmp / RESUME_KEY
+            self.resumed = self.resume_key is not None and key.is_file() and key.read_text() == self.resume_key
+            if tmp.exists() and not self.resumed:
                 shutil.rmtree(tmp)
-            tmp.mkdir()
+            tmp.mkdir(exist_ok=True)
+            if self.resume_key is not None:
+                key.write_text(self.resume_key)
             self._tmp[t] = tmp
 
     def dir(self, target: str | None = None) -> Path:
@@ -334,6 +350,7 @@ class StageWriter:
         """Write the manifest and swap every temp folder in place; returns the manifest."""
         self.timings.setdefault("total_s", round(time.perf_counter() - self._t0, 3))
         stage_tmp = self.dir()
+        (stage_tmp / RESUME_KEY).unlink(missing_ok=True)
         outputs = sorted(
             p.relative_to(self._tmp[t]).as_posix() if t == self.stage else f"{t}/{p.relative_to(self._tmp[t]).as_posix()}"
             for t in self.targets
@@ -376,6 +393,6 @@ class StageWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None:
+        if exc_type is not None and not (self.resume_key is not None and issubclass(exc_type, KeyboardInterrupt)):
             self.abort()
         return False

@@ -6,7 +6,10 @@ Metrics take display images in [0, 1].
 """
 
 import numpy as np
+import torch
 from skimage.metrics import structural_similarity
+
+from rawtool.raw.tonemap import exposure_white, tonemap
 
 
 def affine_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -61,3 +64,20 @@ def ssim(x: np.ndarray, y: np.ndarray) -> float:
     return float(structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
                                        channel_axis=-1, gaussian_weights=True, sigma=1.5,
                                        use_sample_covariance=False))
+
+
+def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarray | None, p: float = 97.0) -> float:
+    """Affine-aligned sRGB PSNR of a render against its ground truth.
+
+    Raw renders (`raw_to_rgb` given: H×W×3 camera RGB) are aligned per colour channel in the
+    raw domain (eqs. 29-30), then both go through the postprocessing of §4.3 with the truth's
+    exposure (its p-th percentile); sRGB renders (`raw_to_rgb` None, the LDR baseline) are
+    aligned per channel in sRGB against the sRGB truth.
+    """
+    aligned = affine_align(pred, truth)
+    if raw_to_rgb is None:
+        return psnr(np.clip(aligned, 0, 1), truth)
+    m = np.asarray(raw_to_rgb, np.float32).T
+    truth_rgb, pred_rgb = torch.from_numpy(truth @ m), torch.from_numpy(aligned @ m)
+    white = exposure_white(truth_rgb, p)
+    return psnr(tonemap(pred_rgb, exposure=white)[0].numpy(), tonemap(truth_rgb, exposure=white)[0].numpy())

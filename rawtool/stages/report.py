@@ -1,0 +1,70 @@
+"""`rawtool report`: error against run time from `train/metrics.csv`, as a plot and a table."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+from rawtool.errors import RawtoolError
+from rawtool.scene import Scene, atomic_path
+
+
+def read_metrics(scene: Scene) -> list[dict]:
+    """The rows of train/metrics.csv as floats (empty cells → nan)."""
+    scene.require("train")
+    path = scene.artifact("train", "metrics")
+    if not path.is_file():
+        raise RawtoolError(f"{path}: missing; rerun `rawtool train {scene.root}`")
+    with open(path) as f:
+        return [{k: float(v) if v not in ("", None) else math.nan for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def table(rows: list[dict], lines: int = 10) -> str:
+    """A short text table: about `lines` rows evenly spaced in time, the held-out rows included."""
+    held = [r for r in rows if not math.isnan(r.get("heldout_psnr", math.nan))]
+    step = max(1, len(rows) // lines)
+    chosen = sorted({id(r): r for r in rows[::step] + held + rows[-1:]}.values(), key=lambda r: r["step"])
+    out = [f"{'step':>7} {'seconds':>8} {'loss':>10} {'train dB':>9} {'held-out dB':>12}"]
+    for r in chosen:
+        h = r.get("heldout_psnr", math.nan)
+        out.append(f"{r['step']:7.0f} {r['wall_s']:8.1f} {r['loss']:10.4g} {r['train_psnr']:9.2f} "
+                   f"{'' if math.isnan(h) else f'{h:.2f}':>12}")
+    return "\n".join(out)
+
+
+def plot(scene: Scene, rows: list[dict]) -> str:
+    """Write train/report.png: PSNR (train batch and held-out) against training seconds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = scene.require("train")
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    t = [r["wall_s"] for r in rows]
+    ax.plot(t, [r["train_psnr"] for r in rows], lw=1, alpha=0.6, label="train batch (vs noisy targets)")
+    held = [(r["wall_s"], r["heldout_psnr"]) for r in rows if not math.isnan(r.get("heldout_psnr", math.nan))]
+    if held:
+        ax.plot(*zip(*held), "o-", lw=2, label=f"held-out, aligned sRGB (vs {m['decisions']['heldout_reference']['value']})")
+    noisy = m["figures"].get("noisy_input_psnr")
+    if noisy:
+        ax.axhline(noisy, color="grey", ls="--", label=f"noisy input {noisy:.1f} dB")
+    ax.set_xlabel("training time (s)")
+    ax.set_ylabel("PSNR (dB)")
+    ax.set_title(f"{scene.root.name}: error against run time ({m['config']['mode']}, {m['config']['device']})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = scene.artifact("train", "report")
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return str(out)
+
+
+def run(scene: Scene) -> tuple[str, str]:
+    """(path of the plot, text table)."""
+    rows = read_metrics(scene)
+    if not rows:
+        raise RawtoolError(f"{scene.artifact('train', 'metrics')}: no rows yet")
+    return plot(scene, rows), table(rows)
