@@ -7,6 +7,8 @@ Both start from decoded raw values in memory and produce a 16-bit sRGB image wit
     python benchmarks/tonemap_speed.py [--runs 5] [--threads 2]
 """
 
+import rawtool  # noqa: F401  (first: it sets OpenMP's wait policy before torch loads)
+
 import argparse
 import statistics
 import tempfile
@@ -20,7 +22,6 @@ import torch
 from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
 from rawtool.raw.colour import raw_to_rgb_matrix
-from rawtool.raw.levels import normalise
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
 from rawtool.raw.colour import neutral_for_d65
@@ -53,8 +54,7 @@ def main():
     matrix = raw_to_rgb_matrix(COLOR_MATRIX_D65, neutral)
 
     def ours():
-        z = normalise(dn, black, 4095)
-        return tonemap(linear_rgb(z, pattern, matrix), bits=16)[0]
+        return tonemap(linear_rgb(dn, pattern, matrix, (black, 4095)), bits=16)[0]
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frame.dng"

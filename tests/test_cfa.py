@@ -6,6 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
                              mosaic, parse_cfa)
+from rawtool.raw.levels import normalise
 
 
 def reference_demosaic(x, pattern):
@@ -47,6 +48,15 @@ def test_demosaic_fused_matrix_equals_matrix_after():
     plain = demosaic_bilinear(x, parse_cfa("GRBG")).numpy()
     fused = demosaic_bilinear(x, parse_cfa("GRBG"), m).numpy()
     np.testing.assert_allclose(fused, plain @ m.T, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_levels_equal_normalising_first():
+    rng = np.random.default_rng(4)
+    dn = rng.integers(0, 4096, (9, 12)).astype(np.uint16)
+    black = np.array([[500.0, 510.0], [520.0, 530.0]])
+    expected = demosaic_bilinear(normalise(dn, black, 4095), parse_cfa("GBRG")).numpy()
+    got = demosaic_bilinear(dn, parse_cfa("GBRG"), levels=(black, 4095)).numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-7)
 
 
 def test_demosaic_of_mosaic_of_constant_colour_is_exact():

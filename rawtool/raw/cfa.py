@@ -52,16 +52,18 @@ def _neighbours(pattern, py: int, px: int, c: int) -> list[tuple[int, int]]:
     raise ValueError(f"pattern {cfa_name(pattern)} has no channel {c} near ({py}, {px})")
 
 
-def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
+def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None) -> torch.Tensor:
     """Bilinear demosaic (supplement §4.3 step 4) of an H×W mosaic for any 2×2 pattern.
 
     Measured values are kept; a missing value is the mean of the in-bounds neighbours of
     that colour, so border pixels average only the neighbours that exist (no wrap-around,
     unlike the official code). `matrix` (3×3), when given, is applied to every demosaiced
     pixel on the fly (`rgb = matrix @ camera_rgb`: steps 5-6 fused, saving a pass).
+    `levels` = (black, white), when given, normalises raw digital numbers on the fly (eq. 22
+    per CFA position, `black` a 2×2 array), saving another.
     Returns an H×W×3 float32 tensor (a view of channel-planar storage).
     """
-    x = torch.as_tensor(mosaic, dtype=torch.float32)
+    x = torch.as_tensor(mosaic)
     h, w = x.shape
     ny, nx = (h + 1) // 2, (w + 1) // 2
     pattern = np.asarray(pattern)
@@ -72,7 +74,11 @@ def demosaic_bilinear(mosaic, pattern, matrix=None) -> torch.Tensor:
         for b in range(2):
             part = x[1 - a :: 2, 1 - b :: 2]
             r, c = 1 - a + part.shape[0], 1 - b + part.shape[1]
-            sub[a][b][1 - a : r, 1 - b : c] = part
+            dst = sub[a][b][1 - a : r, 1 - b : c]
+            dst.copy_(part)
+            if levels is not None:
+                black = float(np.asarray(levels[0], dtype=np.float64).reshape(2, 2)[1 - a, 1 - b])
+                dst.sub_(black).mul_(1.0 / (float(levels[1]) - black))
             for pad in (sub[a][b][: 1 - a], sub[a][b][r:], sub[a][b][:, : 1 - b], sub[a][b][:, c:]):
                 pad.zero_()
     valid_y = torch.zeros(2 * ny + 2)

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from rawtool.raw.cfa import demosaic_bilinear
+from rawtool.raw.levels import normalise
 
 SRGB_LINEAR_LIMIT = 0.0031308
 CURVES = ("srgb", "reinhard", "log")
@@ -93,7 +94,7 @@ def _display(z: torch.Tensor, curve: str, white: float | None) -> torch.Tensor:
 
 def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = None,
             ev: float = 0.0, white: float | None = None, bits: int | None = None,
-            chunk_rows: int = 32):
+            chunk_rows: int = 64):
     """Linear RGB (step 6 output) → display image, and the exposure used.
 
     `srgb`: steps 7-9 exactly (eqs. 25-27). `reinhard` / `log`: the alternate HDR curves of
@@ -124,13 +125,14 @@ def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = 
     return (out if bits is None else out.numpy()), scale
 
 
-def linear_rgb(bayer, pattern, raw_to_rgb) -> torch.Tensor:
+def linear_rgb(bayer, pattern, raw_to_rgb, levels=None) -> torch.Tensor:
     """Steps 4-6 of §4.3: bilinear demosaic, white balance and `C_all` (one fused pass).
 
-    `bayer` is normalised (eq. 22) H×W; linear (already demosaiced) data are H×W×3 and
-    skip the demosaic. Returns linear sRGB, H×W×3 float32.
+    `bayer` is an H×W mosaic, normalised (eq. 22) or, with `levels` = (black, white), raw
+    digital numbers normalised on the fly (step 3 fused too); linear (already demosaiced)
+    data are H×W×3 and skip the demosaic. Returns linear sRGB, H×W×3 float32.
     """
-    x = torch.as_tensor(bayer, dtype=torch.float32)
-    if x.ndim == 3:
-        return x @ torch.as_tensor(raw_to_rgb, dtype=torch.float32).T
-    return demosaic_bilinear(x, pattern, raw_to_rgb)
+    if np.ndim(bayer) == 3:
+        x = normalise(np.asarray(bayer), *levels) if levels is not None else bayer
+        return torch.as_tensor(x, dtype=torch.float32) @ torch.as_tensor(raw_to_rgb, dtype=torch.float32).T
+    return demosaic_bilinear(bayer, pattern, raw_to_rgb, levels)

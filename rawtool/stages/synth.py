@@ -20,7 +20,7 @@ from rawtool.io.dng import write_dng
 from rawtool.io.images import write_exr, write_jpeg, write_png
 from rawtool.raw.cfa import mosaic, parse_cfa
 from rawtool.raw.colour import neutral_for_d65, raw_to_rgb_matrix, rgb_to_raw_matrix
-from rawtool.raw.levels import normalise, to_dn
+from rawtool.raw.levels import to_dn
 from rawtool.raw.noise import add_noise, gaussian_blur, noise_profile
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter, write_json_atomic
@@ -125,7 +125,7 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
                 color_matrix2=COLOR_MATRIX_D65, exposure_time=shutter, iso=cfg.iso,
                 noise_profile=[shot, read] * 3, model="synthetic",
             )
-            jpeg_rgb = linear_rgb(normalise(dn, black, cfg.white_level), pattern, to_rgb).numpy()
+            jpeg_rgb = linear_rgb(dn, pattern, to_rgb, (black, cfg.white_level)).numpy()
             display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur), bits=8)
             write_jpeg(w.dir("images") / f"{name}.jpg", display)
             exr_attrs = {"space": "camera_raw", "raw_to_rgb": to_rgb.tolist(), "view": name}

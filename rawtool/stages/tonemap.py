@@ -18,7 +18,6 @@ from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, write_exr, write_png
 from rawtool.raw.colour import raw_to_rgb_matrix
-from rawtool.raw.levels import normalise
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter
 
@@ -51,9 +50,8 @@ def linear_from_file(path: Path) -> tuple[torch.Tensor, str]:
     sidecar = path.with_suffix(".json")
     meta = read_metadata(path, sidecar if sidecar.is_file() else None)
     dn = read_pixels(path, meta)
-    z = normalise(dn, meta.black_level, meta.white_level)
     matrix = raw_to_rgb_matrix(meta.color_matrix, meta.as_shot_neutral)
-    return linear_rgb(z, meta.cfa_pattern, matrix), f"DNG ({meta.camera})"
+    return linear_rgb(dn, meta.cfa_pattern, matrix, (meta.black_level, meta.white_level)), f"DNG ({meta.camera})"
 
 
 def render_outputs(rgb: torch.Tensor, opts: TonemapOptions, png: Path, exr: Path | None) -> float:
