@@ -94,15 +94,15 @@ def _display(z: torch.Tensor, curve: str, white: float | None) -> torch.Tensor:
 
 def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = None,
             ev: float = 0.0, white: float | None = None, bits: int | None = None,
-            chunk_rows: int = 256):
+            chunk_rows: int = 64):
     """Linear RGB (step 6 output) → display image, and the exposure used.
 
     `srgb`: steps 7-9 exactly (eqs. 25-27). `reinhard` / `log`: the alternate HDR curves of
     §4.3's last paragraph, on the same exposure-normalised image (`white` defaults to the
     image's largest value, found beforehand). `ev` scales by 2^ev. With `bits` (8 or 16)
     the result is quantised (round to nearest) into a contiguous H×W×3 numpy array of
-    uint8/uint16; otherwise a float tensor in [0, 1]. Works in row chunks (few and large,
-    so that few parallel regions are started: they stall when the machine is busy).
+    uint8/uint16; otherwise a float tensor in [0, 1]. Works in row chunks (few enough to start
+    few parallel regions, which stall on a busy machine; small enough to stay in cache).
     """
     rgb = torch.as_tensor(rgb, dtype=torch.float32)
     if curve not in CURVES:
