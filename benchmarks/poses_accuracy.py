@@ -53,7 +53,7 @@ def run_preset(root: Path, preset: str, views: int | None, min_registered: float
     n = m["figures"]["images"]
     print("\n".join(attempt_rows(preset, n, m["decisions"]["attempts"]["value"])))
     print(f"  rot° / pos%: mean and max over registered views after a similarity alignment on the camera "
-          f"centres; pos% of the true camera spread ({m['figures'].get('position_error_extent', 0) * 100:.3f} % "
+          f"centres and axes; pos% of the true camera spread ({m['figures'].get('position_error_extent', 0) * 100:.3f} % "
           f"of the scene extent); poses total {m['timings']['total_s']:.1f} s")
     b = bounds.run(scene)["figures"]
     print(f"  bounds (true units): near {b['near_true_units']:.3f} vs true {b['true_near']:.3f}, far "

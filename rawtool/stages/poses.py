@@ -165,7 +165,7 @@ def _truth(scene: Scene) -> dict | None:
 
 def score_against_truth(poses: dict[str, np.ndarray], truth: dict) -> dict | None:
     """Rotation (degrees) and position errors (fractions of the true camera spread and of the
-    scene extent, the largest true depth) after a similarity alignment on the camera centres."""
+    scene extent, the largest true depth) after a similarity alignment on the camera centres and axes."""
     names = sorted(n for n in poses if n in truth["c2w"])
     if len(names) < 3:
         return None
