@@ -3,7 +3,9 @@
 from pathlib import Path
 
 import pytest
+from click.testing import CliRunner
 
+from rawtool.cli import main
 from rawtool.scene import Scene
 from rawtool.stages import synth
 
@@ -35,3 +37,18 @@ def clean_bracketed_scene(tmp_path_factory) -> Scene:
     """4 views, 2 shutter speeds, miscalibrated fast shutter, BGGR, no noise, ISO 800."""
     return make_scene(tmp_path_factory.mktemp("clean"), views=4, width=48, height=40, iso=800, noise=False,
                       shutters=[1 / 30, 1 / 120], miscalibration=[0.89, 0.93, 0.75], cfa="BGGR")
+
+
+def run_cli(*args):
+    """Invoke the `rawtool` command line in-process; returns click's Result (stderr apart)."""
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_one_line_error(result, *needles):
+    """An expected failure: exit code 2, one `rawtool: error:` line naming `needles`, no traceback."""
+    assert result.exit_code == 2, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rawtool: error: "), result.stderr
+    assert "Traceback" not in result.output
+    for n in needles:
+        assert n in lines[0], lines[0]

@@ -5,21 +5,16 @@ import json
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
+from conftest import assert_one_line_error, run_cli
 from rawtool import geometry as g
-from rawtool.cli import main
 from rawtool.io import colmap
 from rawtool.io.images import write_png
 from rawtool.scene import Scene
 from rawtool.stages import bounds as stage
 from rawtool.stages import poses
 from rawtool.synth.cameras import orbit_cameras
-from test_poses import assert_one_line_error, demo_posed, fern_posed  # noqa: F401  (session fixtures)
-
-
-def run_cli(*args):
-    return CliRunner().invoke(main, [str(a) for a in args])
+from test_poses import demo_posed, fern_posed  # noqa: F401  (session fixtures)
 
 
 @pytest.fixture(scope="module")

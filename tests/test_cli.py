@@ -8,25 +8,9 @@ import sys
 import numpy as np
 import pytest
 import tifffile
-from click.testing import CliRunner
 
-from conftest import shared_data
-from rawtool.cli import main
+from conftest import assert_one_line_error, run_cli as run, shared_data
 from rawtool.io.images import read_image
-
-
-def run(*args):
-    result = CliRunner().invoke(main, [str(a) for a in args])
-    return result
-
-
-def assert_one_line_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("rawtool: error: "), result.stderr
-    assert "Traceback" not in result.output
-    for n in needles:
-        assert n in lines[0]
 
 
 def assert_nothing_written(scene):

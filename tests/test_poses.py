@@ -10,11 +10,9 @@ import shutil
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from conftest import make_scene, shared_data
+from conftest import assert_one_line_error, make_scene, run_cli, shared_data
 from rawtool import geometry as g
-from rawtool.cli import main
 from rawtool.io import colmap
 from rawtool.io.images import write_jpeg, write_png
 from rawtool.scene import Scene
@@ -23,19 +21,6 @@ from rawtool.stages import poses as stage
 from rawtool.synth.cameras import forward_facing_cameras
 
 DARK_FORCED_FAILURE = {"1": {"init_min_num_inliers": 100000}}  # attempt 1 cannot find an initial pair
-
-
-def run_cli(*args):
-    return CliRunner().invoke(main, [str(a) for a in args])
-
-
-def assert_one_line_error(result, *needles):
-    assert result.exit_code == 2, result.output
-    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("rawtool: error: "), result.stderr
-    assert "Traceback" not in result.output
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 def assert_nothing_written(root):
