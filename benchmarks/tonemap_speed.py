@@ -7,6 +7,8 @@ Both start from decoded raw values in memory and produce a 16-bit sRGB image wit
     python benchmarks/tonemap_speed.py [--runs 5] [--threads 2]
 """
 
+import rawtool  # noqa: F401  (first: it sets OpenMP's wait policy before torch loads)
+
 import argparse
 import statistics
 import tempfile
