@@ -1,0 +1,35 @@
+"""A dense voxel grid of features (DVGO / Plenoxels style), trilinearly interpolated.
+
+Conventions: points (N, 3) in the cube [-1, 1]³; the resolution (X, Y, Z) counts vertices;
+the table is (X·Y·Z, C) in `interp`'s volume layout; features (N, C).
+"""
+
+import torch
+
+from nerf.fields.interp import interpolate, resample_volume, volume_lookup
+
+
+class GridFeatures(torch.nn.Module):
+    def __init__(self, resolution, components: int = 1, init_scale: float = 0.1, generator=None):
+        super().__init__()
+        self.resolution = tuple(int(r) for r in resolution)
+        n = self.resolution[0] * self.resolution[1] * self.resolution[2]
+        self.table = torch.nn.Parameter(init_scale * torch.randn(n, components, generator=generator))
+
+    @property
+    def out_features(self) -> int:
+        return self.table.shape[1]
+
+    def forward(self, points):
+        index, weight = volume_lookup(points, self.resolution)
+        return interpolate(self.table, index, weight)
+
+    def parameter_groups(self) -> dict:
+        return {"grid": [self.table], "net": []}
+
+    @torch.no_grad()
+    def grow(self, resolution):
+        """Resample the table to `resolution` (a new parameter: reset the optimiser)."""
+        resolution = tuple(int(r) for r in resolution)
+        self.table = torch.nn.Parameter(resample_volume(self.table, self.resolution, resolution))
+        self.resolution = resolution

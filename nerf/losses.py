@@ -1,0 +1,87 @@
+"""RawNeRF's losses and masks (supplement §3, §6.2) and the ray-weight regularisers.
+
+Conventions: predictions `pred` and targets `target` are (B, 3) linear colours per ray;
+`mask` (B, 3) is 1 where a channel is supervised (the Bayer one-hot of §6.2 for raw mosaics,
+all ones for RGB images) and 0 elsewhere. Per-ray weights `w` and intervals
+`u_start`/`u_end` follow `render` (B, S, sorted along the last axis). A CFA `pattern` is a
+2×2 array of channel indices (0 = R, 1 = G, 2 = B); pixel (row y, column x) measured
+`pattern[y % 2, x % 2]`. Losses are means over the supervised entries (the official code
+normalises by the mask sum); regularisers are means over rays.
+"""
+
+import torch
+
+EPSILON = 1e-3
+POWER = 1.0
+# Floor of the loss weight's denominator: keeps ε → 0 with ŷ → 0 finite (1e-8 ≪ any ε used).
+MIN_DENOMINATOR = 1e-8
+
+
+def masked_mean(x, mask):
+    """Σ mask·x / max(Σ mask, 1)."""
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def reweighted_l2(pred, target, mask, epsilon: float = EPSILON, power: float = POWER):
+    """The reweighted L2 loss, supplement eq. 3 with eq. 18's weight:
+    mean over the mask of [ (ŷ - y) / (sg(ŷ) + ε)^p ]².
+
+    Its gradient is the linearisation (eq. 8) of the gradient of the tonemapped L2 loss
+    (eq. 1) with ψ(z) = log(z + ε) for p = 1; ε = 1e-3 and p = 1 are the paper's choice.
+    sg(ŷ) is clamped at 0 (a negative prediction never shrinks the denominator below ε).
+    """
+    denom = (pred.detach().clamp_min(0) + epsilon).clamp_min(MIN_DENOMINATOR)
+    return masked_mean(((pred - target) / denom.pow(power)).square(), mask)
+
+
+def l2(pred, target, mask):
+    """Plain L2 (the LDR NeRF baseline's loss on tonemapped sRGB targets)."""
+    return masked_mean((pred - target).square(), mask)
+
+
+def bayer_one_hot(pattern, row, col):
+    """(B, 3) one-hot of the channel each pixel measured (§6.2), any 2×2 pattern."""
+    pattern = torch.as_tensor(pattern, device=row.device).long()
+    channel = pattern[row % 2, col % 2]
+    return torch.nn.functional.one_hot(channel, 3).float()
+
+
+def border_mask(height: int, width: int, border: int = 4):
+    """(H, W) bool, False within `border` pixels of the edges (§6.2's 4-pixel border mask)."""
+    m = torch.zeros(height, width, dtype=torch.bool)
+    m[border:height - border, border:width - border] = True
+    return m
+
+
+def training_mask(height: int, width: int, border: int = 4, saturated=None):
+    """Pixels to train on: inside the border and, when `saturated` ((N, H, W) bool, from
+    ingest) is given, not saturated. Returns (H, W) or (N, H, W) bool."""
+    m = border_mask(height, width, border)
+    return m if saturated is None else m & ~torch.as_tensor(saturated, dtype=torch.bool)
+
+
+def weight_variance(w, u_start, u_end):
+    """The weight variance regulariser, supplement eqs. 9-17, O(S) per ray:
+    t̄ = Σ w_i (t_i + t_{i-1})/2 (eq. 13) and
+    L_w = Σ w_i [(t_i - t̄)² + (t_i - t̄)(t_{i-1} - t̄) + (t_{i-1} - t̄)²] / 3 (eq. 17),
+    with t_{i-1}, t_i = u_start, u_end. The weights are used as they are (eq. 15's p_w is
+    w_i/Δ_i on each interval), so a ray that is not opaque weighs in by its opacity.
+    Returns (B,)."""
+    mean = (w * 0.5 * (u_start + u_end)).sum(-1, keepdim=True)
+    a, b = u_end - mean, u_start - mean
+    return (w * (a * a + a * b + b * b) / 3).sum(-1)
+
+
+def distortion(w, u_start, u_end):
+    """mip-NeRF 360's distortion loss (Barron et al. 2022, eq. 15) in O(S) via prefix sums:
+    Σ_{i,j} w_i w_j |m_i - m_j| + (1/3) Σ_i w_i² Δ_i, with midpoints m and lengths Δ in u.
+    For sorted midpoints the double sum is 2 Σ_i w_i (m_i W_{<i} - (wm)_{<i}). Returns (B,)."""
+    mid = 0.5 * (u_start + u_end)
+    wm = w * mid
+    w_before = torch.cumsum(w, -1) - w
+    wm_before = torch.cumsum(wm, -1) - wm
+    pairwise = 2 * (w * (mid * w_before - wm_before)).sum(-1)
+    return pairwise + (w * w * (u_end - u_start)).sum(-1) / 3
+
+
+REGULARISERS = {"weight_variance": weight_variance, "distortion": distortion}

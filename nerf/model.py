@@ -1,0 +1,105 @@
+"""The radiance model: ray space → samples → occupancy culling → field → volume rendering.
+
+Conventions: rays are world (origins, dirs) (B, 3) as `rays.pixel_rays` gives them; `ratio`
+and `shutter` (B,) are each ray's image exposure (see `exposure`). The field sees field
+coordinates in [-1, 1]³; outputs are `render.Rendered` with depth in the sampling parameter u
+(`space.depth` converts it).
+"""
+
+import math
+
+import torch
+
+from nerf.exposure import ExposureCorrection, expose
+from nerf.render import Rendered, composite, compositing_weights, log_transmittance, optical_thickness
+from nerf.sampling import OccupancyGrid, pack, subdivide
+
+# Samples whose weight is below this get no colour evaluation (TensoRF's `rayMarch_weight_thres`).
+COLOUR_WEIGHT_THRESHOLD = 1e-4
+# Samples that light reaches with less than this transmittance get no gradient pass.
+TRANSMITTANCE_THRESHOLD = 1e-4
+
+
+class RadianceModel(torch.nn.Module):
+    def __init__(self, space, field, occupancy: OccupancyGrid, exposure: ExposureCorrection | None = None,
+                 samples_per_ray: int = 64):
+        super().__init__()
+        self.space = space
+        self.field = field
+        self.occupancy = occupancy
+        self.exposure = exposure
+        self.samples_per_ray = samples_per_ray
+
+    @property
+    def n_coarse(self) -> int:
+        """Coarse occupancy tests per ray: one per cell along the grid's longest axis, or one
+        per sample when there are fewer samples."""
+        return min(self.samples_per_ray, max(self.occupancy.resolution))
+
+    @property
+    def n_samples(self) -> int:
+        """Samples per ray before culling: `samples_per_ray` rounded up to a multiple of
+        `n_coarse`."""
+        return self.n_coarse * math.ceil(self.samples_per_ray / self.n_coarse)
+
+    def fine_samples(self, rays, n_rays: int, device):
+        """Fine intervals (B, K) inside the occupied coarse intervals, and their validity."""
+        u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
+        order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
+        return subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
+
+    def render_rays(self, origins, dirs, ratio=None, shutter=None, randomized: bool = False,
+                    generator=None) -> Rendered:
+        """Render rays; `ratio`/`shutter` apply the image's exposure (None: the reference's).
+        Randomized: one uniform point per fine interval (stratified), else midpoints."""
+        n, device = len(origins), origins.device
+        rays = self.space.prepare(origins, dirs)
+        u_start, u_end, valid = self.fine_samples(rays, n, device)
+        ray_id = torch.nonzero(valid)[:, 0]
+        u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
+        frac = torch.rand(u0.shape, generator=generator, device=device) if randomized else 0.5
+        flat_rays = (rays[0][ray_id], rays[1][ray_id])
+        points = self.space.points(flat_rays, u0 + frac * (u1 - u0))[:, 0]
+        delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
+        with torch.no_grad():
+            sigma = self.padded(self.field.density(points), valid)
+            alive = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
+        if torch.is_grad_enabled():
+            # Second pass, with gradients, only where light still arrives (early ray termination).
+            alive_flat = alive[valid]
+            valid = valid & alive
+            points, ray_id = points[alive_flat], ray_id[alive_flat]
+            sigma = self.padded(self.field.density(points), valid)
+            delta = delta * valid
+        w = compositing_weights(sigma, delta)
+        needs_colour = w[valid].detach() > COLOUR_WEIGHT_THRESHOLD
+        colour = self.field.colour(points[needs_colour], dirs[ray_id[needs_colour]])
+        rgb = torch.zeros(len(points), 3, device=device).masked_scatter(needs_colour[:, None], colour)
+        out = composite(w, self.padded(rgb, valid), u_start, u_end, sigma, delta)
+        if ratio is not None:
+            out.rgb = expose(out.rgb, ratio, shutter, self.exposure)
+        return out
+
+    @staticmethod
+    def padded(x, valid):
+        """Flat per-sample values (N, …) laid out as (B, K, …) by `valid` (B, K), zeros elsewhere."""
+        mask = valid.view(valid.shape + (1,) * (x.dim() - 1))
+        return torch.zeros(valid.shape + x.shape[1:], device=x.device, dtype=x.dtype).masked_scatter(mask, x)
+
+    def update_occupancy(self, generator=None) -> float:
+        """Refresh the occupancy grid from the field's density; returns the occupied fraction."""
+        step = self.space.nominal_length(self.n_samples)
+        return self.occupancy.update(self.field.density, step, generator)
+
+    @torch.no_grad()
+    def render_chunks(self, origins, dirs, ratio=None, shutter=None, chunk: int = 8192) -> dict:
+        """Render many rays without gradients, `chunk` at a time: dict of rgb (B, 3),
+        opacity (B,), depth (B,) in u."""
+        parts = []
+        for i in range(0, len(origins), chunk):
+            sl = slice(i, i + chunk)
+            out = self.render_rays(origins[sl], dirs[sl], None if ratio is None else ratio[sl],
+                                   None if shutter is None else shutter[sl])
+            parts.append((out.rgb, out.opacity, out.depth))
+        rgb, opacity, depth = (torch.cat(p) for p in zip(*parts))
+        return {"rgb": rgb, "opacity": opacity, "depth": depth}

@@ -1,0 +1,379 @@
+"""The training loop: random ray batches, Adam with a log-linear schedule, clipping, a NaN guard,
+coarse-to-fine growth, occupancy updates, atomic checkpoints, resume, and `metrics.csv`.
+
+Conventions: `TrainData` holds the training images only. `targets` are normalised raw Bayer
+mosaics (N, H, W) with their CFA `pattern` (2×2 channel indices, see `losses`), or RGB images
+(N, H, W, 3) (linear raw RGB, or tonemapped sRGB for the LDR baseline); `mask` (N, H, W) or
+(H, W) bool marks trainable pixels (border and saturation, `losses.training_mask`). Exposure
+per image: `ratio` = t_i / t_max and `shutter` = index of its shutter speed among the
+distinct ones (`exposure`); both None for LDR targets.
+
+Progress p ∈ [0, 1] drives the learning rate and the regulariser's annealing:
+p = max(step / steps, train_seconds / time_budget); growth and occupancy updates go by step. Training seconds exclude held-out
+evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
+step-limited run is bit-reproducible for a seed, a time-limited one is not.
+Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename) and
+`metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
+against its noisy targets, peak 1), heldout_psnr (when `evaluate` ran), lr, samples_per_ray
+(after culling), occupied (fraction of the occupancy grid), skipped_steps (NaN guard).
+"""
+
+import csv
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field as dataclass_field
+from pathlib import Path
+
+import torch
+
+from nerf import losses
+from nerf.exposure import ExposureCorrection
+from nerf.fields import make_field
+from nerf.fields.heads import colour_shift_for
+from nerf.metrics import mse_to_psnr
+from nerf.model import RadianceModel
+from nerf.rays import Cameras, pixel_centres, pixel_rays, space_from_dict
+from nerf.sampling import OccupancyGrid
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.csv"
+METRIC_COLUMNS = ("step", "wall_s", "loss", "train_psnr", "heldout_psnr", "lr", "samples_per_ray", "occupied",
+                  "skipped_steps")
+
+
+@dataclass
+class TrainConfig:
+    """Every option of a training run (defaults: the fast CPU configuration for RawNeRF)."""
+
+    steps: int = 30000
+    time_budget: float | None = None  # seconds of training; the schedule then ends with the budget
+    batch_rays: int = 4096
+    seed: int = 0
+    device: str = "cpu"
+    mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
+    epsilon: float = losses.EPSILON
+    power: float = losses.POWER
+    regulariser: str = "weight_variance"  # or "distortion" or "none"
+    regulariser_weight: float = 1e-2
+    regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
+    lr_density: float = 0.1
+    lr_grid: float = 0.02
+    lr_net: float = 2e-3
+    lr_final_ratio: float = 0.05
+    warmup_steps: int = 100
+    clip_value: float = 0.1
+    clip_norm: float = 0.1
+    density_encoder: str = "grid"
+    colour_encoder: str = "vm"
+    field_options: dict = dataclass_field(default_factory=dict)
+    resolution: tuple = (256, 192, 128)
+    initial_resolution: tuple = (64, 48, 32)
+    growth: tuple = (300, 600, 900, 1200)  # steps at which the resolution steps up
+    samples_per_ray: int = 64
+    occupancy_resolution: tuple = (64, 64, 64)
+    occupancy_alpha: float = 1e-3
+    occupancy_every: int = 16
+    occupancy_start: int = 32
+    log_every: int = 50
+    eval_every_s: float = 0.0  # training seconds between `evaluate` calls (0: only at the end)
+    checkpoint_every_s: float = 60.0  # training seconds between checkpoints (always one at the end)
+
+
+@dataclass
+class TrainData:
+    cameras: Cameras
+    targets: torch.Tensor
+    mask: torch.Tensor | None = None
+    pattern: tuple | None = None
+    ratio: torch.Tensor | None = None
+    shutter: torch.Tensor | None = None
+
+    @property
+    def n_shutters(self) -> int:
+        return 1 if self.shutter is None else int(self.shutter.max()) + 1
+
+    @property
+    def reference_shutter(self) -> int:
+        """The shutter index of the longest exposure (ratio 1)."""
+        return 0 if self.shutter is None else int(self.shutter[torch.argmax(self.ratio)])
+
+
+@dataclass
+class TrainResult:
+    model: RadianceModel
+    step: int
+    wall_s: float
+    skipped_steps: int
+    heldout_psnr: float | None
+    checkpoint: Path
+
+
+def progress_fraction(cfg: TrainConfig, step: int, seconds: float) -> float:
+    p = step / cfg.steps
+    if cfg.time_budget:
+        p = max(p, seconds / cfg.time_budget)
+    return min(p, 1.0)
+
+
+def learning_rate_factor(cfg: TrainConfig, step: int, p: float) -> float:
+    """Log-linear decay 1 → `lr_final_ratio` over progress p, times mip-NeRF's sine warm-up
+    from 0.01 over `warmup_steps` (the official schedule, 1e-3 → 1e-5 after 2500 steps)."""
+    decay = math.exp(p * math.log(cfg.lr_final_ratio))
+    warm = 0.01 + 0.99 * math.sin(0.5 * math.pi * min(1.0, step / max(cfg.warmup_steps, 1)))
+    return decay * warm
+
+
+def resolution_at(cfg: TrainConfig, step: int) -> tuple:
+    """Coarse-to-fine: after k of the `growth` steps, each axis is
+    initial·(final/initial)^(k/len(growth)) (TensoRF's log-linear voxel-count schedule)."""
+    k = sum(step >= g for g in cfg.growth)
+    frac = k / len(cfg.growth) if cfg.growth else 1.0
+    return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
+
+
+def regulariser_weight(cfg: TrainConfig, p: float) -> float:
+    ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
+    return cfg.regulariser_weight * ramp
+
+
+def build_model(cfg: TrainConfig, space, n_shutters: int, reference_shutter: int, resolution=None,
+                generator=None) -> RadianceModel:
+    options = {"density": cfg.density_encoder, "colour": cfg.colour_encoder,
+               "colour_activation": "exp" if cfg.mode == "raw" else "sigmoid", **cfg.field_options}
+    if resolution is None:
+        resolution = cfg.initial_resolution if cfg.growth else cfg.resolution
+    field_ = make_field(tuple(resolution), generator=generator, **options)
+    exposure = ExposureCorrection(n_shutters, reference_shutter) if n_shutters > 1 and cfg.mode == "raw" else None
+    occupancy = OccupancyGrid(cfg.occupancy_resolution, cfg.occupancy_alpha)
+    return RadianceModel(space, field_, occupancy, exposure, cfg.samples_per_ray).to(cfg.device)
+
+
+def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
+    """The mean target value at the reference exposure (target / ratio) over random pixels."""
+    flat = torch.randint(0, data.targets.shape[0] * data.cameras.height * data.cameras.width, (samples,),
+                         generator=generator)
+    values = data.targets.reshape(len(data.targets), -1)
+    image, pixel = flat // values.shape[1], flat % values.shape[1]
+    level = data.targets.reshape(-1, 3)[flat].float().mean(-1) if data.targets.dim() == 4 else values[image, pixel]
+    if data.ratio is not None:
+        level = level / data.ratio[image]
+    return float(level.float().mean())
+
+
+def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> torch.optim.Adam:
+    groups = model.field.parameter_groups()
+    lrs = {"density": cfg.lr_density, "grid": cfg.lr_grid, "net": cfg.lr_net}
+    params = [{"params": groups[k], "lr": lr, "base_lr": lr} for k, lr in lrs.items() if groups[k]]
+    if model.exposure is not None:
+        params.append({"params": list(model.exposure.parameters()), "lr": cfg.lr_net, "base_lr": cfg.lr_net})
+    return torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15, fused=True)
+
+
+def sample_batch(data: TrainData, n: int, generator, device):
+    """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure."""
+    cams = data.cameras
+    total = len(cams) * cams.height * cams.width
+    mask = None if data.mask is None else data.mask.expand(len(cams), cams.height, cams.width).reshape(-1)
+    chosen = torch.empty(0, dtype=torch.long)
+    while len(chosen) < n:
+        draw = torch.randint(0, total, (2 * n,), generator=generator)
+        chosen = torch.cat([chosen, draw if mask is None else draw[mask[draw]]])
+    flat = chosen[:n]
+    image, u, v = pixel_centres(cams, flat)
+    origins, dirs = pixel_rays(cams, image, u, v)
+    if data.targets.dim() == 3:
+        value = data.targets.reshape(-1)[flat].float()
+        channel_mask = losses.bayer_one_hot(data.pattern, v.long(), u.long())
+        target = value[:, None] * channel_mask
+    else:
+        target = data.targets.reshape(-1, 3)[flat].float()
+        channel_mask = torch.ones_like(target)
+    ratio = None if data.ratio is None else data.ratio[image].float()
+    shutter = None if data.shutter is None else data.shutter[image].long()
+    move = (lambda x: None if x is None else x.to(device))  # noqa: E731
+    return tuple(move(x) for x in (origins, dirs, target, channel_mask, ratio, shutter))
+
+
+def clip_gradients(params, clip_value: float, clip_norm: float) -> bool:
+    """Clip by value, then by global norm (the official code's order). Returns False, leaving
+    gradients untouched, when any gradient is NaN or infinite (the step is to be skipped)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads or not all(torch.isfinite(g).all() for g in grads):
+        return False
+    if clip_value > 0:
+        torch.nn.utils.clip_grad_value_(params, clip_value)
+    if clip_norm > 0:
+        torch.nn.utils.clip_grad_norm_(params, clip_norm)
+    return True
+
+
+class StopRequest:
+    """Turns SIGINT into a flag the loop checks between steps, so a Ctrl-C lands on a step
+    boundary and is followed by a checkpoint (then KeyboardInterrupt is raised)."""
+
+    def __init__(self):
+        self.requested = False
+        self.previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.requested = True
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temp file beside `path`, then an atomic rename."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path, device: str = "cpu") -> RadianceModel:
+    """The model of a checkpoint, ready to render."""
+    state = torch.load(path, map_location=device, weights_only=False)
+    cfg = TrainConfig(**{**state["config"], "device": device})
+    model = build_model(cfg, space_from_dict(state["space"]), state["n_shutters"], state["reference_shutter"],
+                        state["resolution"])
+    model.load_state_dict(state["model"])
+    return model
+
+
+class MetricsLog:
+    """`metrics.csv`, rewritten atomically with every appended row (a few hundred rows at most)."""
+
+    def __init__(self, path: Path, rows: list[dict]):
+        self.path, self.rows = path, rows
+
+    @classmethod
+    def resume(cls, path: Path, last_step: int) -> "MetricsLog":
+        """The log of a resumed run: rows past the checkpoint's step are dropped."""
+        rows = []
+        if path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= last_step]
+        return cls(path, rows)
+
+    def append(self, row: dict) -> None:
+        self.rows.append(row)
+        tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, METRIC_COLUMNS)
+            writer.writeheader()
+            writer.writerows(self.rows)
+        os.replace(tmp, self.path)
+
+
+def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
+    n = max(totals["count"], 1)
+    return {"step": step, "wall_s": f"{seconds:.3f}", "loss": f"{totals['loss'] / n:.6g}",
+            "train_psnr": f"{mse_to_psnr(totals['mse'] / n):.3f}",
+            "heldout_psnr": "" if heldout is None else f"{heldout:.3f}", "lr": f"{lr:.4g}",
+            "samples_per_ray": f"{totals['samples'] / n:.2f}", "occupied": f"{occupied:.4f}",
+            "skipped_steps": skipped}
+
+
+def train(data: TrainData, space, cfg: TrainConfig, out_dir, evaluate=None, progress=None,
+          resume: bool = True) -> TrainResult:
+    """Train (or resume from `out_dir/checkpoint.pt`) and return the model.
+
+    `evaluate(model) -> float` is the held-out PSNR (called every `eval_every_s` training
+    seconds and at the end); `progress(row)` receives each metrics row (for a progress bar).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out_dir / CHECKPOINT
+    generator = torch.Generator().manual_seed(cfg.seed)
+    state = torch.load(ckpt_path, weights_only=False) if resume and ckpt_path.exists() else None
+    if state is not None:
+        model = build_model(cfg, space, data.n_shutters, data.reference_shutter, state["resolution"])
+        model.load_state_dict(state["model"])
+        optimizer = make_optimizer(cfg, model)
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        step, seconds, skipped, totals = state["step"], state["seconds"], state["skipped"], state["totals"]
+        occupied, heldout = state["occupied"], state["heldout"]
+        log = MetricsLog.resume(out_dir / METRICS, step)
+    else:
+        model = build_model(cfg, space, data.n_shutters, data.reference_shutter, generator=generator)
+        activation = "exp" if cfg.mode == "raw" else "sigmoid"
+        model.field.head.shift.fill_(colour_shift_for(mean_level(data, generator=generator), activation))
+        optimizer = make_optimizer(cfg, model)
+        step, seconds, skipped, occupied, heldout = 0, 0.0, 0, 1.0, None
+        totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
+        log = MetricsLog(out_dir / METRICS, [])
+    regulariser = losses.REGULARISERS.get(cfg.regulariser)
+    rgb_loss = losses.reweighted_l2 if cfg.mode == "raw" else (lambda y, t, m, **_: losses.l2(y, t, m))
+    last_eval = last_ckpt = seconds
+
+    def checkpoint():
+        save_checkpoint(ckpt_path, {
+            "model": model.state_dict(), "resolution": model.field.resolution, "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(), "step": step, "seconds": seconds, "skipped": skipped,
+            "totals": totals, "occupied": occupied, "heldout": heldout, "config": asdict(cfg),
+            "space": space.to_dict(), "n_shutters": data.n_shutters, "reference_shutter": data.reference_shutter})
+
+    def run_evaluation():
+        nonlocal heldout
+        if evaluate is not None:
+            model.eval()
+            heldout = float(evaluate(model))
+            model.train()
+        return heldout
+
+    with StopRequest() as stop:
+        while progress_fraction(cfg, step, seconds) < 1.0:
+            t0 = time.perf_counter()
+            p = progress_fraction(cfg, step, seconds)
+            target_res = resolution_at(cfg, step)
+            if target_res != model.field.resolution:
+                model.field.grow(target_res)
+                optimizer = make_optimizer(cfg, model)
+            if step >= cfg.occupancy_start and step % cfg.occupancy_every == 0:
+                occupied = model.update_occupancy(generator)
+            lr_factor = learning_rate_factor(cfg, step, p)
+            for group in optimizer.param_groups:
+                group["lr"] = group["base_lr"] * lr_factor
+            origins, dirs, target, mask, ratio, shutter = sample_batch(data, cfg.batch_rays, generator, cfg.device)
+            out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=generator)
+            loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
+            if regulariser is not None and cfg.regulariser_weight > 0:
+                loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            params = [q for g in optimizer.param_groups for q in g["params"]]
+            if torch.isfinite(loss) and clip_gradients(params, cfg.clip_value, cfg.clip_norm):
+                optimizer.step()
+                totals["loss"] += float(loss.detach())
+                totals["mse"] += float(losses.masked_mean((out.rgb.detach() - target).square(), mask))
+                totals["samples"] += float((out.w > 0).sum()) / len(origins)
+                totals["count"] += 1
+            else:
+                skipped += 1
+            step += 1
+            seconds += time.perf_counter() - t0
+            finished = progress_fraction(cfg, step, seconds) >= 1.0
+            evaluated = None
+            if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= cfg.eval_every_s):
+                evaluated, last_eval = run_evaluation(), seconds
+            if step % cfg.log_every == 0 or finished or evaluated is not None:
+                row = format_row(step, seconds, totals, evaluated, optimizer.param_groups[0]["lr"], skipped, occupied)
+                log.append(row)
+                totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
+                if progress is not None:
+                    progress(row)
+            if finished or stop.requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
+                checkpoint()
+                last_ckpt = seconds
+            if stop.requested:
+                raise KeyboardInterrupt
+    return TrainResult(model, step, seconds, skipped, heldout, ckpt_path)
