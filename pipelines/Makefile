@@ -28,6 +28,8 @@ demo: setup
 	$(RAWTOOL) synth $(DEMO) --preset demo --force
 	$(RAWTOOL) ingest $(DEMO)
 	$(RAWTOOL) tonemap $(DEMO)
+	$(RAWTOOL) poses $(DEMO)
+	$(RAWTOOL) bounds $(DEMO)
 	$(RAWTOOL) status $(DEMO)
 
 ## The test suite (CI runs exactly this).
