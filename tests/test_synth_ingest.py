@@ -118,7 +118,7 @@ def test_noise_matches_the_recorded_noise_profile(tmp_path):
                       for v in cams["views"]])
     resid = (bayer - clean).ravel()
     x = clean.ravel()
-    for lo, hi in ((0.0, 0.05), (0.1, 0.3)):
+    for lo, hi in np.quantile(x, [[0.0, 0.3], [0.7, 1.0]]):  # the darkest and brightest 30 %
         sel = (x >= lo) & (x < hi)
         assert sel.sum() > 500
         expected = np.mean(shot * x[sel] + read)

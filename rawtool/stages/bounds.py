@@ -3,7 +3,9 @@
 Per registered image: the z-depths (along the camera axis) of the 3D points it observes,
 keeping points with a small reprojection error and a long enough track; near/far are low/high
 percentiles of them (0.1 and 99.9 by default, as LLFF's `imgs2poses`). The scene's near/far
-follow NeRF's LLFF loader: 0.9 × the smallest per-image near, the largest per-image far.
+follow NeRF's LLFF loader for near, 0.9 × the smallest per-image near, and take 1.1 × the largest
+per-image far (LLFF's NDC rays run to infinity; ours stop at far, so far needs a margin too:
+the far corners of a scene often carry no feature points).
 `tighten` narrows both (1st/99th percentiles, no margin), after the supplement's observation
 that COLMAP's bounds are often too wide; `near`/`far` override the scene values.
 
@@ -32,6 +34,7 @@ from rawtool.scene import STAGES, Scene, StageWriter, write_json_atomic
 DEFAULT_PERCENTILES = (0.1, 99.9)
 TIGHT_PERCENTILES = (1.0, 99.0)
 NEAR_MARGIN = 0.9  # NeRF's LLFF loader: near = 0.9 · min(near_i)
+FAR_MARGIN = 1.1  # far = 1.1 · max(far_i): rays stop at far
 MIN_POINTS = 20  # fewer filtered points than this in an image: use all of its points
 MIN_TAIL = 3  # points at or beyond each bound (see geometry.depth_bounds)
 
@@ -93,7 +96,7 @@ def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
     names = [v["name"] for v in views]
     c2w = np.stack([np.asarray(v["c2w"], dtype=np.float64) for v in views])
     low, high = cfg.percentiles or (TIGHT_PERCENTILES if cfg.tighten else DEFAULT_PERCENTILES)
-    margin = 1.0 if cfg.tighten else NEAR_MARGIN
+    margin, far_margin = (1.0, 1.0) if cfg.tighten else (NEAR_MARGIN, FAR_MARGIN)
 
     with StageWriter(scene, "bounds", asdict(cfg)) as w:
         w.record_inputs(STAGES["bounds"].inputs(scene))
@@ -117,6 +120,7 @@ def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
             for n in [n for n, b in per_view.items() if b["near"] is None]:
                 w.warn(f"{n}: observes no 3D point in front of it; the scene bounds leave it out")
         elif cams.get("shipped_bounds"):
+            far_margin = 1.0  # shipped bounds are used as they are
             for name in names:
                 near, far = cams["shipped_bounds"][name]
                 per_view[name] = {"points": None, "points_kept": None, "near": near, "far": far, "filtered": False}
@@ -129,10 +133,11 @@ def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
         if not valid:
             raise RawtoolError(f"{scene.root / cams['model']}: no image observes any 3D point; rerun `rawtool poses`")
         near = margin * min(b["near"] for b in valid)
-        far = max(b["far"] for b in valid)
+        far = far_margin * max(b["far"] for b in valid)
         w.decide("scene_bounds", [near, far],
-                 f"near = {margin:g} × the smallest image near, far = the largest image far"
-                 + (" (--tighten: no margin)" if cfg.tighten else " (NeRF's LLFF loader)"))
+                 f"near = {margin:g} × the smallest image near, far = {far_margin:g} × the largest image far"
+                 + (" (--tighten: no margin)" if cfg.tighten else " (LLFF's near margin; far's as our rays stop at far)"
+                    if far_margin > 1 else ""))
         if cfg.near is not None or cfg.far is not None:
             near = cfg.near if cfg.near is not None else near
             far = cfg.far if cfg.far is not None else far

@@ -52,6 +52,7 @@ class SynthConfig:
     saturated_row: bool = False
     miscalibration: list | None = None  # per-channel gain of the fast shutters (§4.4)
     noise: bool = True  # False: quantisation only (the "∞ shutter" clean case of Table 2)
+    optics_blur: float = 1.0  # σ in pixels of the lens + anti-aliasing filter's Gaussian PSF
     jpeg_blur: float = 0.7
     seed: int = 0
 
@@ -107,6 +108,8 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
             scale = cfg.brightness * shutter / t_ref
             miscal = gain if shutter < t_ref else np.ones(3, np.float32)
             rgb, depth = render_view(world, cam)
+            if cfg.optics_blur > 0:  # a real sensor sees the scene through the lens's PSF
+                rgb = gaussian_blur(rgb, cfg.optics_blur)
             clean = (rgb @ to_raw.T).astype(np.float32) * np.float32(scale)
             expected = mosaic(clean * miscal, pattern)
             noisy = add_noise(expected, shot, read, rng) if cfg.noise else expected
@@ -149,8 +152,8 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
             "as_shot_neutral": neutral.tolist(),
             "raw_to_rgb": to_rgb.tolist(),
             "noise_profile": [shot, read],
-            "ground_truth": "linear/*.exr: clean camera RGB at each view's normalised raw scale, before "
-                            "noise and before the fast-shutter miscalibration (E[raw] = mosaic(gt · miscalibration))",
+            "ground_truth": "linear/*.exr: clean camera RGB at each view's normalised raw scale, through "
+                            f"the optics (Gaussian PSF, σ = {cfg.optics_blur} px), before noise and before the fast-shutter miscalibration (E[raw] = mosaic(gt · miscalibration))",
             "views": records,
         }
         write_json_atomic(w.path("cameras"), cameras_json)
