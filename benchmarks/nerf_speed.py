@@ -33,7 +33,7 @@ from nerf.losses import training_mask
 from nerf.metrics import affine_align, psnr
 from nerf.rays import make_cameras, ndc_space_for, pixel_centres, pixel_rays
 from nerf.trainer import TrainConfig, TrainData, train
-from rawtool.io.images import read_exr
+from rawtool.io.images import read_exr, write_png
 from rawtool.raw.cfa import demosaic_bilinear, parse_cfa
 from rawtool.raw.tonemap import tonemap
 from rawtool.scene import Scene
@@ -92,15 +92,24 @@ class Benchmark:
         reference, white = tonemap(truth @ self.to_rgb.T)
         return psnr(tonemap(aligned @ self.to_rgb.T, exposure=white)[0], reference)
 
-    def render(self, model, j: int):
+    def render(self, model, j: int) -> dict:
         pixels = torch.arange(self.height * self.width) + j * self.height * self.width
         image, u, v = pixel_centres(self.test_cameras, pixels)
         origins, dirs = pixel_rays(self.test_cameras, image, u, v)
         out = model.render_chunks(origins, dirs, self.test_ratio[image], None)
-        return out["rgb"].reshape(self.height, self.width, 3)
+        return {k: x.reshape(self.height, self.width, -1) for k, x in out.items()}
 
     def heldout_psnr(self, model) -> float:
-        return float(np.mean([self.srgb_psnr(self.render(model, j), t) for j, t in enumerate(self.truth)]))
+        return float(np.mean([self.srgb_psnr(self.render(model, j)["rgb"], t) for j, t in enumerate(self.truth)]))
+
+    def contact_sheet(self, model, path: Path) -> None:
+        """Held-out view 0: aligned render | truth above, depth (u) | opacity below, as a PNG."""
+        out = self.render(model, 0)
+        reference, white = tonemap(self.truth[0] @ self.to_rgb.T)
+        render = tonemap(affine_align(out["rgb"], self.truth[0]) @ self.to_rgb.T, exposure=white)[0]
+        grey = lambda x: x.expand(-1, -1, 3)  # noqa: E731
+        sheet = torch.cat([torch.cat([render, reference], 1), torch.cat([grey(out["depth"]), grey(out["opacity"])], 1)])
+        write_png(path, (sheet.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8))
 
     def noisy_psnr(self) -> float:
         return float(np.mean([self.srgb_psnr(demosaic_bilinear(n, self.pattern), t)
@@ -149,6 +158,7 @@ def main():
     ap.add_argument("--out", type=Path, help="training folder (default: a temporary one)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides")
     ap.add_argument("--no-train", action="store_true", help="only --fields")
+    ap.add_argument("--png", type=Path, help="write a contact sheet of held-out view 0 here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, {load_average()}")
@@ -176,6 +186,8 @@ def main():
         if result.model.exposure is not None:
             print("learned exposure gains per shutter:", result.model.exposure.gains().detach().numpy().round(4).tolist(),
                   "true:", sorted({tuple(m) for m in bench.miscalibration}))
+        if args.png:
+            bench.contact_sheet(result.model, args.png)
         print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

@@ -36,6 +36,8 @@ class ExposureCorrection(torch.nn.Module):
 
 
 def expose(rgb, ratio, shutter=None, correction: ExposureCorrection | None = None):
-    """The colour image i records: shutter scaling, then the learned correction if any."""
+    """The colour image i records: shutter scaling, then the learned correction when there
+    is one and `shutter` is given (None: the reference's calibration, e.g. to render the
+    clean scene at another exposure)."""
     rgb = shutter_scaling(rgb, ratio)
-    return rgb if correction is None else correction(rgb, shutter)
+    return rgb if correction is None or shutter is None else correction(rgb, shutter)

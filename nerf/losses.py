@@ -60,13 +60,16 @@ def training_mask(height: int, width: int, border: int = 4, saturated=None):
     return m if saturated is None else m & ~torch.as_tensor(saturated, dtype=torch.bool)
 
 
-def weight_variance(w, u_start, u_end):
+def weight_variance(w, u_start, u_end, normalise: bool = True):
     """The weight variance regulariser, supplement eqs. 9-17, O(S) per ray:
     t̄ = Σ w_i (t_i + t_{i-1})/2 (eq. 13) and
     L_w = Σ w_i [(t_i - t̄)² + (t_i - t̄)(t_{i-1} - t̄) + (t_{i-1} - t̄)²] / 3 (eq. 17),
-    with t_{i-1}, t_i = u_start, u_end. The weights are used as they are (eq. 15's p_w is
-    w_i/Δ_i on each interval), so a ray that is not opaque weighs in by its opacity.
-    Returns (B,)."""
+    with t_{i-1}, t_i = u_start, u_end. With `normalise` the weights are first divided by
+    their sum (the probability distribution p_w of eq. 10, w_i/(Δ_i Σw) on each interval), so
+    the loss is a pure spread penalty; without, p_w = w_i/Δ_i as eqs. 11-17 write it, which a
+    ray also lowers by becoming transparent. Returns (B,)."""
+    if normalise:
+        w = w / w.sum(-1, keepdim=True).clamp_min(1e-6)
     mean = (w * 0.5 * (u_start + u_end)).sum(-1, keepdim=True)
     a, b = u_end - mean, u_start - mean
     return (w * (a * a + a * b + b * b) / 3).sum(-1)

@@ -72,6 +72,10 @@ class OccupancyGrid(torch.nn.Module):
         self.occupied = self.density > threshold
         return self.occupied.float().mean().item()
 
+    @property
+    def all_occupied(self) -> bool:
+        return bool(self.occupied.all())
+
     def is_occupied(self, points):
         """(…,) bool: the point lies in an occupied cell of the cube."""
         index, inside = cell_index(points, self.resolution)

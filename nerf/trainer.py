@@ -24,7 +24,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, field as dataclass_field
+from dataclasses import asdict, dataclass, field as dataclass_field, replace
 from pathlib import Path
 
 import torch
@@ -48,9 +48,9 @@ METRIC_COLUMNS = ("step", "wall_s", "loss", "train_psnr", "heldout_psnr", "lr", 
 class TrainConfig:
     """Every option of a training run (defaults: the fast CPU configuration for RawNeRF)."""
 
-    steps: int = 30000
+    steps: int = 3000
     time_budget: float | None = None  # seconds of training; the schedule then ends with the budget
-    batch_rays: int = 4096
+    batch_rays: int = 2048
     seed: int = 0
     device: str = "cpu"
     mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
@@ -60,21 +60,21 @@ class TrainConfig:
     regulariser_weight: float = 1e-2
     regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
     lr_density: float = 0.1
-    lr_grid: float = 0.02
-    lr_net: float = 2e-3
+    lr_grid: float = 0.1
+    lr_net: float = 0.01
     lr_final_ratio: float = 0.05
-    warmup_steps: int = 100
+    warmup_steps: int = 20
     clip_value: float = 0.1
     clip_norm: float = 0.1
     density_encoder: str = "grid"
-    colour_encoder: str = "vm"
-    field_options: dict = dataclass_field(default_factory=dict)
-    resolution: tuple = (256, 192, 128)
-    initial_resolution: tuple = (64, 48, 32)
-    growth: tuple = (300, 600, 900, 1200)  # steps at which the resolution steps up
-    samples_per_ray: int = 64
+    colour_encoder: str = "grid"
+    field_options: dict = dataclass_field(default_factory=lambda: {"colour_components": 3})
+    resolution: tuple = (256, 192, 64)
+    initial_resolution: tuple = (128, 96, 32)
+    growth: tuple = (500,)  # steps at which the resolution steps up
+    samples_per_ray: int = 32
     occupancy_resolution: tuple = (64, 64, 64)
-    occupancy_alpha: float = 1e-3
+    occupancy_alpha: float = 1e-2
     occupancy_every: int = 16
     occupancy_start: int = 32
     log_every: int = 50
@@ -132,6 +132,21 @@ def resolution_at(cfg: TrainConfig, step: int) -> tuple:
     k = sum(step >= g for g in cfg.growth)
     frac = k / len(cfg.growth) if cfg.growth else 1.0
     return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
+
+
+def resolution_for(space, width: int, height: int, longest: int = 256, depth: int = 64) -> tuple:
+    """The field resolution a space needs: in NDC, x and y follow the reference image's
+    pixels (its longest side capped at `longest`) and z has `depth` vertices in disparity; a
+    contracted 360° cube gets `longest`/2 per axis."""
+    if space.to_dict()["kind"] != "ndc":
+        return (longest // 2,) * 3
+    scale = min(1.0, longest / max(width, height))
+    return max(2, round(width * scale)), max(2, round(height * scale)), depth
+
+
+def sized(cfg: TrainConfig, resolution) -> TrainConfig:
+    """`cfg` with the final `resolution` and an initial one at half of it (coarse-to-fine)."""
+    return replace(cfg, resolution=tuple(resolution), initial_resolution=tuple(max(2, r // 2) for r in resolution))
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:

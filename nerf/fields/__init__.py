@@ -61,7 +61,7 @@ class Field(torch.nn.Module):
                 self.density_encoder.table.zero_()  # uniform initial fog
         self.colour_encoder = make_encoder(colour, self.resolution, colour_components, generator,
                                            **(colour_options or {}))
-        self.head = ColourHead(self.colour_encoder.out_features, sh_degree, colour_activation)
+        self.head = ColourHead(self.colour_encoder.out_features, sh_degree, colour_activation, generator)
 
     def density(self, points):
         """σ = scale · softplus(Σ density features + shift) (N,)."""

@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from nerf.fields.heads import seeded_linear
 from nerf.fields.interp import interpolate, volume_lookup
 
 PRIMES = (1, 2654435761, 805459861)
@@ -43,8 +44,8 @@ class HashFeatures(torch.nn.Module):
         self.table_size = 2**log2_table
         self.table = torch.nn.Parameter(
             (torch.rand(levels * self.table_size, features, generator=generator) * 2 - 1) * 1e-4)
-        self.mlp = torch.nn.Sequential(torch.nn.Linear(levels * features, hidden), torch.nn.ReLU(),
-                                       torch.nn.Linear(hidden, components))
+        self.mlp = torch.nn.Sequential(seeded_linear(levels * features, hidden, generator), torch.nn.ReLU(),
+                                       seeded_linear(hidden, components, generator))
 
     @property
     def out_features(self) -> int:

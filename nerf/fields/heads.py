@@ -49,6 +49,16 @@ def sh_basis(dirs, degree: int):
     return torch.cat(out, -1)
 
 
+def seeded_linear(n_in: int, n_out: int, generator=None) -> torch.nn.Linear:
+    """nn.Linear with torch's default initialisation drawn from `generator` (reproducible runs)."""
+    layer = torch.nn.Linear(n_in, n_out)
+    bound = 1 / math.sqrt(n_in)
+    with torch.no_grad():
+        torch.nn.init.uniform_(layer.weight, -bound, bound, generator=generator)
+        torch.nn.init.uniform_(layer.bias, -bound, bound, generator=generator)
+    return layer
+
+
 def colour_shift_for(mean_colour: float, activation: str) -> float:
     """The activation shift that makes raw = 0 render `mean_colour` (the data's mean level):
     log(mean) for exp (5 → -log mean in the official exp(x - 5)), logit(mean) for sigmoid."""
@@ -61,11 +71,11 @@ class ColourHead(torch.nn.Module):
     (TensoRF's 'SH' appearance basis); degree 0 is view-independent. The activation's
     `shift` is a buffer (saved with the model), set from the data by `colour_shift_for`."""
 
-    def __init__(self, features: int, sh_degree: int = 0, activation: str = "exp"):
+    def __init__(self, features: int, sh_degree: int = 0, activation: str = "exp", generator=None):
         super().__init__()
         self.sh_degree = sh_degree
         self.activation = COLOUR_ACTIVATIONS[activation]
-        self.basis = torch.nn.Linear(features, 3 * (sh_degree + 1) ** 2)
+        self.basis = seeded_linear(features, 3 * (sh_degree + 1) ** 2, generator)
         self.register_buffer("shift", torch.tensor(COLOUR_SHIFT if activation == "exp" else 0.0))
 
     def forward(self, features, dirs):

@@ -25,9 +25,6 @@ import warnings
 
 import torch
 
-# torch warns once that CSR tensors are "beta"; the one CSR operation used here is stable.
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-
 
 def splat_eager(grad, weight, index, rows: int):
     """The transposed interpolation: Σ over lookups of weight · grad into (rows, C)."""
@@ -68,8 +65,10 @@ class _Interpolate(torch.autograd.Function):
         n, k = index.shape
         if table.device.type == "cpu" and n:
             crow = torch.arange(0, n * k + 1, k, device=table.device)
-            matrix = torch.sparse_csr_tensor(crow, index.reshape(-1), weight.reshape(-1), (n, table.shape[0]),
-                                             check_invariants=False)
+            with warnings.catch_warnings():  # CSR tensors are "beta"; this one product is stable
+                warnings.simplefilter("ignore", UserWarning)
+                matrix = torch.sparse_csr_tensor(crow, index.reshape(-1), weight.reshape(-1), (n, table.shape[0]),
+                                                 check_invariants=False)
             return matrix @ table
         return (table[index] * weight[..., None]).sum(1)
 

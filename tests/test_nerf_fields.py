@@ -1,0 +1,124 @@
+"""nerf.fields: interpolation against `grid_sample`, its backward against autograd, the
+compiled scatter against eager, coarse-to-fine resampling, encoders and the field."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nerf.fields import ENCODERS, make_encoder, make_field
+from nerf.fields.heads import COLOUR_MAX_LOG, colour_shift_for, hdr_colour, sh_basis
+from nerf.fields.interp import (interpolate, line_lookup, plane_lookup, resample_plane, resample_volume, splat,
+                                splat_eager, volume_lookup)
+
+
+def test_plane_lookup_matches_grid_sample():
+    torch.manual_seed(0)
+    na, nb, c = 7, 5, 3
+    image = torch.randn(1, c, nb, na)  # grid_sample: x indexes width (a), y height (b)
+    table = image[0].reshape(c, -1).T.contiguous()
+    xy = torch.rand(200, 2) * 2 - 1
+    index, weight = plane_lookup(xy[:, 0], xy[:, 1], na, nb)
+    expected = F.grid_sample(image, xy.view(1, -1, 1, 2), align_corners=True).view(c, -1).T
+    torch.testing.assert_close(interpolate(table, index, weight), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_volume_lookup_matches_grid_sample():
+    torch.manual_seed(1)
+    res, c = (4, 6, 5), 2
+    volume = torch.randn(1, c, *res)  # (X, Y, Z) storage; grid_sample's (x, y, z) index (W, H, D) = (Z, Y, X)
+    table = volume[0].reshape(c, -1).T.contiguous()
+    p = torch.rand(300, 3) * 2 - 1
+    index, weight = volume_lookup(p, res)
+    expected = F.grid_sample(volume, p.flip(-1).view(1, -1, 1, 1, 3), align_corners=True).view(c, -1).T
+    torch.testing.assert_close(interpolate(table, index, weight), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_lookups_clamp_points_outside_and_weights_sum_to_one():
+    x = torch.tensor([-3.0, -1.0, 0.3, 1.0, 2.0])
+    index, weight = line_lookup(x, 5)
+    assert int(index.min()) >= 0 and int(index.max()) <= 4
+    torch.testing.assert_close(weight.sum(-1), torch.ones(5))
+
+
+def test_backward_matches_autograd_of_a_gather():
+    torch.manual_seed(2)
+    table = torch.randn(40, 6, requires_grad=True)
+    index = torch.randint(0, 40, (500, 4))
+    weight = torch.rand(500, 4)
+    grad = torch.randn(500, 6)
+    interpolate(table, index, weight).backward(grad)
+    ours = table.grad.clone()
+    table.grad = None
+    (table[index] * weight[..., None]).sum(1).backward(grad)
+    torch.testing.assert_close(ours, table.grad, rtol=1e-5, atol=1e-5)
+
+
+def test_compiled_splat_equals_eager():
+    torch.manual_seed(3)
+    grad, weight = torch.randn(1000, 5), torch.rand(1000, 8)
+    index = torch.randint(0, 77, (1000, 8))
+    torch.testing.assert_close(splat(grad, weight, index, 77), splat_eager(grad, weight, index, 77),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_resampling_is_exact_for_linear_functions():
+    a, b = torch.meshgrid(torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 4), indexing="ij")
+    plane = (2 * a + 3 * b + 1).T.reshape(-1, 1)  # row i_b * n_a + i_a
+    bigger = resample_plane(plane, (5, 4), (9, 7))
+    a9, b7 = torch.meshgrid(torch.linspace(-1, 1, 9), torch.linspace(-1, 1, 7), indexing="ij")
+    torch.testing.assert_close(bigger, (2 * a9 + 3 * b7 + 1).T.reshape(-1, 1), rtol=1e-5, atol=1e-5)
+    x, y, z = torch.meshgrid(*(torch.linspace(-1, 1, n) for n in (3, 4, 5)), indexing="ij")
+    vol = (x - 2 * y + 0.5 * z).reshape(-1, 1)
+    x2, y2, z2 = torch.meshgrid(*(torch.linspace(-1, 1, n) for n in (5, 7, 9)), indexing="ij")
+    torch.testing.assert_close(resample_volume(vol, (3, 4, 5), (5, 7, 9)), (x2 - 2 * y2 + 0.5 * z2).reshape(-1, 1),
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_encoders_grow_and_keep_smooth_content(name):
+    g = torch.Generator().manual_seed(0)
+    small = {"grid": (8, 6, 4), "vm": (8, 6, 4), "hash": (16, 16, 16)}[name]
+    options = {"log2_table": 10, "levels": 4, "base_resolution": 4} if name == "hash" else {}
+    enc = make_encoder(name, small, 3, g, **options)
+    p = torch.rand(64, 3) * 2 - 1
+    before = enc(p).detach()
+    enc.grow(tuple(2 * r for r in small))
+    after = enc(p).detach()
+    assert after.shape == before.shape == (64, enc.out_features)
+    if name == "hash":
+        torch.testing.assert_close(after, before)
+    else:  # bilinear upsampling of a random table keeps interpolated values close
+        assert float((after - before).abs().mean()) < 0.5 * float(before.abs().mean())
+
+
+def test_field_outputs_are_finite_and_positive():
+    field = make_field((16, 12, 8), generator=torch.Generator().manual_seed(0), colour_components=4)
+    p = torch.rand(100, 3) * 2 - 1
+    d = torch.randn(100, 3)
+    sigma, rgb = field.density(p), field.colour(p, d)
+    assert sigma.shape == (100,) and rgb.shape == (100, 3)
+    assert bool((sigma >= 0).all()) and bool((rgb > 0).all()) and bool(torch.isfinite(rgb).all())
+    assert set(field.parameter_groups()) == {"density", "grid", "net"}
+    field.grow((32, 24, 16))
+    assert field.resolution == (32, 24, 16) and field.density_encoder.resolution == (16, 12, 8)
+    assert field.density(torch.zeros(0, 3)).shape == (0,) and field.colour(torch.zeros(0, 3), torch.zeros(0, 3)).shape == (0, 3)
+
+
+def test_hdr_colour_is_unbounded_above_but_finite():
+    raw = torch.tensor([0.0, 10.0, 1e6], requires_grad=True)
+    c = hdr_colour(raw)
+    assert float(c[1].detach()) > 100 and math.isfinite(float(c[2].detach())) and float(c[2].detach()) == pytest.approx(math.exp(COLOUR_MAX_LOG - 5))
+    c.sum().backward()
+    assert bool(torch.isfinite(raw.grad).all())
+    assert math.isclose(math.exp(colour_shift_for(0.07, "exp")), 0.07, rel_tol=1e-9)
+    assert math.isclose(torch.sigmoid(torch.tensor(colour_shift_for(0.3, "sigmoid"))).item(), 0.3, rel_tol=1e-6)
+
+
+def test_sh_basis_is_orthonormal_on_the_sphere():
+    torch.manual_seed(4)
+    d = F.normalize(torch.randn(200000, 3, dtype=torch.float64), dim=-1)
+    basis = sh_basis(d, 2)
+    gram = basis.T @ basis * (4 * math.pi / len(d))
+    torch.testing.assert_close(gram, torch.eye(9, dtype=torch.float64), rtol=0, atol=0.03)

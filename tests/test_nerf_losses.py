@@ -1,0 +1,149 @@
+"""nerf.losses: the reweighted loss and its gradient (eqs. 3, 8, 18), masks, regularisers.
+
+The reweighted loss's gradient against the linearisation of eq. 8. With ψ(z) = log(z + ε)
+(so ψ'(z) = 1/(z + ε), eq. 18, p = 1), the tonemapped loss (eq. 1) has gradient
+2 (ψ(ŷ) - ψ(y)) ψ'(ŷ) and the reweighted loss (eq. 3) 2 ψ'(ŷ)² (ŷ - y); eq. 6 says they
+agree to first order in r = (ŷ - y)/(ŷ + ε). Cases (relative gap |g̃ - g|/|g|, bound checked):
+
+| case                              | ŷ      | y                | r       | gap bound      |
+|-----------------------------------|--------|------------------|---------|----------------|
+| bright, tiny residual             | 0.5    | 0.5005           | -1e-3   | 1e-3           |
+| dark (ŷ ~ ε), tiny residual       | 1e-3   | 1.001e-3         | -5e-4   | 1e-3           |
+| very dark (ŷ ≪ ε)                 | 1e-6   | 2e-6             | -1e-3   | 1e-3           |
+| 1 % residual                      | 0.2    | 0.198            | 1e-2    | 1e-2           |
+| large residual: no agreement      | 0.1    | 0.01             | 0.89    | gap > 0.3      |
+
+Extreme inputs (value and gradient finite): targets far below zero (-1e3) and at 1e4 × the
+mean, ε → 0 (1e-12 and 0) with ŷ → 0, powers p ∈ {0.5, 1, 2}.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nerf.losses import (bayer_one_hot, border_mask, distortion, l2, masked_mean, reweighted_l2, training_mask,
+                         weight_variance)
+from rawtool.raw.cfa import CFA_PATTERNS, bayer_mask, parse_cfa
+
+
+def test_reweighted_l2_matches_its_formula_and_masks():
+    torch.manual_seed(0)
+    pred = torch.rand(100, 3)
+    target = pred + 0.1 * torch.randn(100, 3)
+    mask = (torch.rand(100, 3) > 0.5).float()
+    for eps, p in ((1e-3, 1.0), (1e-2, 2.0), (0.5, 0.5)):
+        expected = (((pred - target) / (pred + eps) ** p) ** 2 * mask).sum() / mask.sum()
+        torch.testing.assert_close(reweighted_l2(pred, target, mask, eps, p), expected)
+    torch.testing.assert_close(l2(pred, target, mask), ((pred - target) ** 2 * mask).sum() / mask.sum())
+    assert float(masked_mean(torch.ones(3), torch.zeros(3))) == 0.0
+
+
+def test_stop_gradient_in_the_weight():
+    pred = torch.tensor([[0.3]], requires_grad=True)
+    target = torch.tensor([[0.1]])
+    reweighted_l2(pred, target, torch.ones(1, 1)).backward()
+    # d/dŷ [(ŷ - y)/(sg(ŷ) + ε)]² = 2 (ŷ - y)/(ŷ + ε)²: the weight is not differentiated
+    assert math.isclose(float(pred.grad), 2 * 0.2 / 0.301**2, rel_tol=1e-5)
+
+
+LINEARISATION = [  # (ŷ, y, bound): bound < 0 means "must disagree by more than |bound|"
+    (0.5, 0.5005, 1e-3),
+    (1e-3, 1.001e-3, 1e-3),
+    (1e-6, 2e-6, 1e-3),
+    (0.2, 0.198, 1e-2),
+    (0.1, 0.01, -0.3),
+]
+
+
+@pytest.mark.parametrize("pred, target, bound", LINEARISATION)
+def test_gradient_is_the_linearised_tonemapped_gradient(pred, target, bound):
+    eps = 1e-3
+    y_hat = torch.tensor([[pred]], dtype=torch.float64, requires_grad=True)
+    y = torch.tensor([[target]], dtype=torch.float64)
+    reweighted_l2(y_hat, y, torch.ones(1, 1, dtype=torch.float64), eps, 1.0).backward()
+    psi = lambda z: math.log(z + eps)  # noqa: E731
+    tonemapped = 2 * (psi(pred) - psi(target)) / (pred + eps)
+    gap = abs(float(y_hat.grad) - tonemapped) / abs(tonemapped)
+    assert gap < bound if bound > 0 else gap > -bound
+
+
+@pytest.mark.parametrize("eps", [1e-3, 1e-12, 0.0])
+@pytest.mark.parametrize("power", [0.5, 1.0, 2.0])
+def test_extreme_inputs_stay_finite(eps, power):
+    mean = 0.05
+    pred = torch.tensor([[0.0, 1e-30, mean], [mean, 1e4 * mean, 1e-8]], requires_grad=True)
+    target = torch.tensor([[-1e3, 1e4 * mean, 0.0], [-1e3, mean, 1e4 * mean]])
+    loss = reweighted_l2(pred, target, torch.ones(2, 3), eps, power)
+    loss.backward()
+    assert math.isfinite(float(loss.detach())) and bool(torch.isfinite(pred.grad).all())
+
+
+@pytest.mark.parametrize("name", sorted(CFA_PATTERNS))
+def test_bayer_one_hot_matches_the_cfa_module(name):
+    rows, cols = torch.meshgrid(torch.arange(7), torch.arange(9), indexing="ij")
+    got = bayer_one_hot(parse_cfa(name), rows.reshape(-1), cols.reshape(-1)).reshape(7, 9, 3)
+    np.testing.assert_array_equal(got.numpy().astype(bool), bayer_mask(parse_cfa(name), 7, 9))
+
+
+def test_border_and_saturation_masks():
+    m = border_mask(10, 12, 4)
+    assert m.sum() == 2 * 4 and bool(m[4:6, 4:8].all())
+    assert bool(border_mask(10, 12, 0).all())
+    saturated = torch.zeros(2, 10, 12, dtype=torch.bool)
+    saturated[1, 5, 5] = True
+    t = training_mask(10, 12, 4, saturated)
+    assert t.shape == (2, 10, 12) and int(t[0].sum()) == 8 and int(t[1].sum()) == 7
+
+
+def integrate_variance(w, t0, t1, steps=20000):
+    """Eq. 15 by numeric integration of p_w = w_i/Δ_i on each interval (gaps allowed)."""
+    lo, hi = float(t0.min()), float(t1.max())
+    t = torch.linspace(lo, hi, steps + 1, dtype=torch.float64)
+    mid = 0.5 * (t[1:] + t[:-1])
+    dt = t[1] - t[0]
+    inside = (mid[:, None] >= t0[None]) & (mid[:, None] < t1[None])
+    density = (inside * (w / (t1 - t0))[None]).sum(-1)
+    mean = (density * mid).sum() * dt
+    return float((density * (mid - mean) ** 2).sum() * dt), float(mean)
+
+
+def test_weight_variance_eq17_matches_numeric_integration_of_eq15():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        edges = np.sort(rng.uniform(0, 1, 13))
+        t0, t1 = torch.tensor(edges[:-1:2]), torch.tensor(edges[1::2])  # disjoint intervals with gaps
+        w = torch.tensor(rng.dirichlet(np.ones(6)) * rng.uniform(0.3, 1.0))
+        expected, _ = integrate_variance(w, t0, t1)
+        got = float(weight_variance(w[None], t0[None], t1[None], normalise=False)[0])
+        assert math.isclose(got, expected, rel_tol=1e-3, abs_tol=1e-7)
+        expected_normalised, _ = integrate_variance(w / w.sum(), t0, t1)
+        assert math.isclose(float(weight_variance(w[None], t0[None], t1[None])[0]), expected_normalised,
+                            rel_tol=1e-3, abs_tol=1e-7)
+
+
+def test_weight_variance_of_a_single_interval_is_uniform_variance():
+    t0, t1 = torch.tensor([[0.2]]), torch.tensor([[0.5]])
+    torch.testing.assert_close(weight_variance(torch.ones(1, 1), t0, t1), torch.tensor([0.3**2 / 12]))
+
+
+def test_distortion_matches_the_quadratic_form():
+    rng = np.random.default_rng(1)
+    edges = torch.tensor(np.sort(rng.uniform(0, 1, (8, 33)), -1))
+    t0, t1 = edges[:, :-1], edges[:, 1:]
+    w = torch.tensor(rng.dirichlet(np.ones(32), 8))
+    mid = 0.5 * (t0 + t1)
+    brute = (w[:, :, None] * w[:, None, :] * (mid[:, :, None] - mid[:, None, :]).abs()).sum((1, 2))
+    brute = brute + (w * w * (t1 - t0)).sum(-1) / 3
+    torch.testing.assert_close(distortion(w, t0, t1), brute)
+
+
+def test_regularisers_are_finite_for_empty_and_opaque_rays():
+    t0 = torch.linspace(0, 1, 17)[:-1].expand(3, 16)
+    t1 = t0 + 1 / 16
+    w = torch.zeros(3, 16, requires_grad=True)
+    for fn in (weight_variance, distortion):
+        out = fn(w, t0, t1).sum()
+        out.backward()
+        assert math.isfinite(float(out.detach())) and bool(torch.isfinite(w.grad).all())

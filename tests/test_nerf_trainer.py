@@ -1,0 +1,137 @@
+"""nerf.trainer: schedules, the NaN guard, checkpoints and resume, metrics.csv, and short
+end-to-end training runs on small synthetic scenes (rawtool synth + ingest)."""
+
+import csv
+import importlib.util
+import math
+import signal
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from nerf.trainer import (METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at,
+                          train)
+from rawtool.stages import ingest
+from conftest import make_scene
+
+BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "nerf_speed.py"
+
+
+def benchmark_module():
+    """The benchmark's scene loader (one loader for the benchmark and these tests)."""
+    spec = importlib.util.spec_from_file_location("nerf_speed", BENCHMARK)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# A configuration small enough for tests: low resolution, few samples, small batches.
+SMALL = TrainConfig(steps=40, batch_rays=256, samples_per_ray=16, initial_resolution=(16, 12, 8),
+                    resolution=(32, 24, 16), growth=(20,), occupancy_resolution=(16, 16, 16), occupancy_start=8,
+                    occupancy_every=8, log_every=10, warmup_steps=5, lr_grid=0.1, lr_net=0.01,
+                    checkpoint_every_s=1e9, field_options={"colour_components": 4})
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory):
+    scene = make_scene(tmp_path_factory.mktemp("nerf"), views=9, width=64, height=48)
+    ingest.run(scene, progress=False)
+    return benchmark_module().Benchmark(scene.root)
+
+
+def test_learning_rate_schedule():
+    cfg = TrainConfig(warmup_steps=100, lr_final_ratio=0.01)
+    assert math.isclose(learning_rate_factor(cfg, 0, 0.0), 0.01)
+    assert math.isclose(learning_rate_factor(cfg, 100, 0.0), 1.0)
+    assert math.isclose(learning_rate_factor(cfg, 10**6, 0.5), 0.1)
+    assert math.isclose(learning_rate_factor(cfg, 10**6, 1.0), 0.01)
+
+
+def test_growth_schedule():
+    cfg = TrainConfig(initial_resolution=(64, 48, 32), resolution=(256, 192, 128), growth=(10, 20))
+    assert resolution_at(cfg, 0) == (64, 48, 32)
+    assert resolution_at(cfg, 10) == (128, 96, 64)
+    assert resolution_at(cfg, 25) == (256, 192, 128)
+    assert resolution_at(replace(cfg, growth=()), 0) == (256, 192, 128)
+
+
+def read_metrics(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path):
+    straight = train(small_scene.data, small_scene.space, SMALL, tmp_path / "straight")
+
+    def interrupt(row):
+        if int(row["step"]) == 20:
+            signal.raise_signal(signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        train(small_scene.data, small_scene.space, SMALL, tmp_path / "resumed", progress=interrupt)
+    assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["step"] == 20
+    resumed = train(small_scene.data, small_scene.space, SMALL, tmp_path / "resumed")
+    assert resumed.step == straight.step == 40
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+    rows = read_metrics(tmp_path / "resumed" / "metrics.csv")
+    assert [int(r["step"]) for r in rows] == [10, 20, 30, 40]
+    assert tuple(rows[0]) == METRIC_COLUMNS
+
+
+def test_nan_targets_are_skipped_and_counted(small_scene, tmp_path):
+    targets = small_scene.data.targets.clone()
+    targets[0] = float("nan")  # every batch draws from image 0
+    data = replace(small_scene.data, targets=targets)
+    result = train(data, small_scene.space, replace(SMALL, steps=10), tmp_path)
+    assert result.skipped_steps == 10
+    assert all(bool(torch.isfinite(p).all()) for p in result.model.parameters())
+    assert read_metrics(tmp_path / "metrics.csv")[-1]["skipped_steps"] == "10"
+
+
+def test_checkpoint_loads_for_rendering(small_scene, tmp_path):
+    result = train(small_scene.data, small_scene.space, replace(SMALL, steps=12), tmp_path)
+    model = load_model(result.checkpoint)
+    c2w = small_scene.data.cameras.c2w[0]
+    origins = c2w[:3, 3].expand(5, 3)
+    dirs = (c2w[:3, :3] @ torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [-0.1, 0.0, 1.0],
+                                        [0.0, -0.1, 1.0]]).T).T
+    torch.testing.assert_close(model.render_chunks(origins, dirs)["rgb"], result.model.render_chunks(origins, dirs)["rgb"])
+
+
+def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
+    """Seconds of training on 7 noisy 64×48 views, held-out views 0 and 8 against the clean
+    truth (affine-aligned sRGB PSNR). Measured: 5.2 dB untrained, 12.6 dB after 300 steps
+    (the bilinearly demosaiced noisy input scores 15.0 dB on this tiny, aliased scene; the
+    benchmark measures the full-size scenes)."""
+    cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512, eval_every_s=1e9)
+    result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=small_scene.heldout_psnr)
+    assert result.heldout_psnr > 11.0, result.heldout_psnr
+    assert result.skipped_steps == 0
+    rows = read_metrics(tmp_path / "metrics.csv")
+    assert float(rows[-1]["train_psnr"]) > float(rows[0]["train_psnr"]) and rows[-1]["heldout_psnr"]
+
+
+def test_exposure_correction_recovers_a_miscalibration(tmp_path):
+    """Clean views at two shutter speeds, the fast one miscalibrated by (0.89, 0.93, 0.75)."""
+    scene = make_scene(tmp_path / "scene", views=6, width=48, height=36, noise=False, shutters=[1 / 30, 1 / 120],
+                       miscalibration=[0.89, 0.93, 0.75])
+    ingest.run(scene, progress=False)
+    bench = benchmark_module().Benchmark(scene.root)
+    assert bench.data.n_shutters == 2
+    cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512)
+    result = train(bench.data, bench.space, cfg, tmp_path / "train")
+    gains = result.model.exposure.gains().detach()
+    fast = 1 - bench.data.reference_shutter
+    torch.testing.assert_close(gains[bench.data.reference_shutter], torch.ones(3))
+    torch.testing.assert_close(gains[fast], torch.tensor([0.89, 0.93, 0.75]), rtol=0.02, atol=0)
+
+
+def test_train_data_reference_shutter():
+    data = TrainData(cameras=None, targets=torch.zeros(3, 2, 2), ratio=torch.tensor([0.25, 1.0, 0.25]),
+                     shutter=torch.tensor([1, 0, 1]))
+    assert data.n_shutters == 2 and data.reference_shutter == 0
