@@ -12,25 +12,33 @@ TORCH  ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 SCENES ?= $(ROOT)/scenes
 DEMO   := $(SCENES)/demo
+TRAIN_BUDGET ?= 150
 
 .PHONY: setup demo test bench clean-demo
 
 $(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
 	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install $(TORCH_PIP_ARGS) "$(TORCH)"
-	$(PY) -m pip install -e "$(ROOT)[dev]"
+	$(PY) -m pip install -e "$(ROOT)[dev,video]"
 	touch $@
 
 setup: $(VENV)/.installed
 
-## The main job on the embedded synthetic scene; grows as stages land.
+## The main job on the embedded synthetic scene: synth → … → train → render → eval → defocus,
+## then a summary (held-out PSNR of the noisy input against the render, files, pictures).
+## TRAIN_BUDGET: seconds of training.
 demo: setup
 	$(RAWTOOL) synth $(DEMO) --preset demo --force
 	$(RAWTOOL) ingest $(DEMO)
 	$(RAWTOOL) tonemap $(DEMO)
 	$(RAWTOOL) poses $(DEMO)
 	$(RAWTOOL) bounds $(DEMO)
+	$(RAWTOOL) train $(DEMO) --time-budget $(TRAIN_BUDGET)
+	$(RAWTOOL) render $(DEMO) --path test --path auto --frames 24 --downscale 2
+	$(RAWTOOL) eval $(DEMO)
+	$(RAWTOOL) defocus $(DEMO) --planes 24 --aperture 0.6
 	$(RAWTOOL) status $(DEMO)
+	$(PY) $(ROOT)/pipelines/summary.py $(DEMO)
 
 ## The test suite (CI runs exactly this).
 test: setup

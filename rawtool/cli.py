@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 
 from rawtool.errors import RawtoolError
-from rawtool.scene import Scene
+from rawtool.scene import STAGES, Scene
 
 
 class RawtoolGroup(click.Group):
@@ -78,11 +78,13 @@ def main():
 @click.option("--miscalibration", type=float, nargs=3,
               help="Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75.")
 @click.option("--noise/--no-noise", default=None, help="Shot + read noise (default on); --no-noise: quantisation only.")
+@click.option("--optics-blur", type=float,
+              help="σ in pixels of the lens's Gaussian PSF (default 1.0; 0: a perfect lens, aliased).")
 @click.option("--seed", type=int, help="Random seed (geometry, textures, cameras, noise).")
 @click.option("--force", is_flag=True, help="Replace raw/ and images/ if the folder has them.")
 @quiet_opt
 def synth(scene, preset, views, width, height, layout, shutters, iso, brightness, emitters, cfa,
-          hot_pixels, saturated_row, miscalibration, noise, seed, force, quiet):
+          hot_pixels, saturated_row, miscalibration, noise, optics_blur, seed, force, quiet):
     """Make a synthetic raw scene with ground truth in SCENE."""
     from rawtool.stages import synth as stage
 
@@ -90,7 +92,8 @@ def synth(scene, preset, views, width, height, layout, shutters, iso, brightness
         preset, views=views, width=width, height=height, layout=layout,
         shutters=list(shutters) or None, iso=iso, brightness=brightness, emitters=emitters, cfa=cfa,
         hot_pixels=hot_pixels, saturated_row=saturated_row,
-        miscalibration=list(miscalibration) if miscalibration else None, noise=noise, seed=seed,
+        miscalibration=list(miscalibration) if miscalibration else None, noise=noise,
+        optics_blur=optics_blur, seed=seed,
     )
     summarise(stage.run(Scene(scene), cfg, force=force, progress=not quiet))
 
@@ -158,7 +161,7 @@ def status(scene, as_json):
             figures = ", ".join(f"{k}={_fmt(v)}" for k, v in list(m["figures"].items())[:5])
             line += f" {m['finished']}  {m['timings'].get('total_s', 0):7.1f} s  {figures}"
         else:
-            line += f" run `rawtool {name} {scene}`" if name != "synth" else ""
+            line += f" run `{STAGES[name].command_for(scene)}`" if name != "synth" else ""
         click.echo(line.rstrip())
         for r in s["reasons"]:
             click.echo(f"{'':17}{r}")
@@ -240,10 +243,14 @@ def bounds(scene, percentiles, near, far, tighten, max_error, min_track_length, 
 @click.option("--holdout", multiple=True, help="Hold out this view (repeatable; overrides --holdout-every).")
 @click.option("--eval-every", "eval_every_s", type=float, default=30.0, show_default=True,
               help="Training seconds between held-out evaluations.")
+@click.option("--checkpoint-every", "checkpoint_every_s", type=float, default=30.0, show_default=True,
+              help="Training seconds between checkpoints (an interrupted run resumes from the last).")
+@click.option("--batch-rays", type=int, default=2048, show_default=True, help="Rays per training step.")
 @quiet_opt
 def train(scene, steps, time_budget, device, seed, mode, regulariser, regulariser_weight, regulariser_anneal,
-          holdout_every, holdout, eval_every_s, quiet):
-    """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in SCENE/train/."""
+          holdout_every, holdout, eval_every_s, checkpoint_every_s, batch_rays, quiet):
+    """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in
+    SCENE/train/ (SCENE/train_ldr/ with --mode ldr)."""
     from rawtool.stages import train as stage
 
     if device == "cuda":
@@ -254,16 +261,153 @@ def train(scene, steps, time_budget, device, seed, mode, regulariser, regularise
     opts = stage.TrainOptions(steps=steps, time_budget=time_budget or None, device=device, seed=seed, mode=mode,
                               regulariser=regulariser, regulariser_weight=regulariser_weight,
                               regulariser_anneal=regulariser_anneal, holdout_every=holdout_every,
-                              holdout=list(holdout), eval_every_s=eval_every_s)
+                              holdout=list(holdout), eval_every_s=eval_every_s,
+                              checkpoint_every_s=checkpoint_every_s, batch_rays=batch_rays)
     summarise(stage.run(Scene(scene), opts, progress=not quiet))
 
 
 @main.command()
 @scene_arg
-def report(scene):
+@click.option("--mode", type=click.Choice(["raw", "ldr"]), default="raw", show_default=True,
+              help="raw: the RawNeRF run (train/); ldr: the LDR baseline (train_ldr/).")
+def report(scene, mode):
     """Plot error against run time of SCENE's training (train/report.png) and print a table."""
     from rawtool.stages import report as stage
+    from rawtool.stages.train import stage_name
 
-    png, text = stage.run(Scene(scene))
+    png, text = stage.run(Scene(scene), stage_name(mode))
     click.echo(text)
     click.echo(f"plot: {png}")
+
+
+def _view_files(values, option: str) -> dict:
+    """{view: Path} from repeated VIEW=FILE values."""
+    out = {}
+    for v in values:
+        view, sep, path = v.partition("=")
+        if not sep or not view or not path:
+            raise RawtoolError(f"{option} {v!r}: expected VIEW=FILE, e.g. view_000=clean.dng")
+        out[view] = Path(path)
+    return out
+
+
+size_opt = click.option("--size", type=int, nargs=2, metavar="W H", help="Output size in pixels (default: the frames').")
+downscale_opt = click.option("--downscale", type=float, default=1.0, show_default=True,
+                             help="Output size = the frames' size / this factor (ignored with --size).")
+exposure_opt = click.option("--exposure", type=float,
+                            help="Linear value mapped to white in the PNGs [default: 97th percentile of a training view].")
+ev_opt = click.option("--ev", type=float, default=0.0, show_default=True, help="Exposure compensation of the PNGs in stops.")
+fps_opt = click.option("--fps", type=float, default=24.0, show_default=True, help="Frame rate of the MP4s.")
+device_opt = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+                          help="Torch device.")
+json_opt = click.option("--json", "as_json", is_flag=True, help="Print the manifest as JSON instead of a summary.")
+
+
+@main.command()
+@scene_arg
+@click.option("--path", "paths", multiple=True, type=click.Choice(["test", "train", "views", "spiral", "ellipse", "auto"]),
+              help="Frame set, repeatable: held-out views, training views, --view views, or a camera path "
+                   "(auto: spiral for forward-facing scenes, ellipse for 360°) [default: test and auto].")
+@click.option("--view", "views", multiple=True, help="Render this posed view (repeatable; adds --path views).")
+@click.option("--frames", type=int, default=60, show_default=True, help="Frames of each camera path.")
+@size_opt
+@downscale_opt
+@exposure_opt
+@ev_opt
+@fps_opt
+@click.option("--half", is_flag=True, help="Half-float EXRs (lossless zip either way) instead of float.")
+@click.option("--chunk", type=int, default=8192, show_default=True, help="Rays per chunk (bounds the memory).")
+@device_opt
+@json_opt
+@quiet_opt
+def render(scene, paths, views, frames, size, downscale, exposure, ev, fps, half, chunk, device, as_json, quiet):
+    """Render the trained model of SCENE: EXR (camera and linear RGB), depth, opacity, PNG, MP4."""
+    from rawtool.stages import render as stage
+
+    _check_device(device)
+    opts = stage.RenderOptions(paths=tuple(paths) or ("test", "auto"), views=tuple(views), frames=frames,
+                               size=tuple(size) if size else None, downscale=downscale, exposure=exposure, ev=ev,
+                               fps=fps, half=half, chunk=chunk, device=device)
+    manifest = stage.run(Scene(scene), opts, progress=not quiet)
+    if as_json:
+        click.echo(json.dumps(manifest, indent=2))
+        return
+    summarise(manifest)
+    click.echo(f"  outputs in {Path(scene) / 'render'}/")
+
+
+@main.command(name="eval")
+@scene_arg
+@click.option("--view", "views", multiple=True, help="Evaluate this view (repeatable) [default: the held-out views].")
+@click.option("--truth", multiple=True, metavar="VIEW=FILE",
+              help="Clean ground truth of a view: a DNG or a camera-RGB EXR (repeatable) [default: synth's clean views].")
+@click.option("--mask", multiple=True, metavar="VIEW=PNG",
+              help="Foreground mask of a view (non-zero = foreground) for the masked metrics (repeatable).")
+@click.option("--crop", type=int, default=16, show_default=True, help="Border pixels left out of the metrics.")
+@click.option("--percentile", type=float, default=97.0, show_default=True,
+              help="Display exposure: this percentile of the ground truth maps to white.")
+@click.option("--error-max", type=float, default=0.2, show_default=True, help="Error map: this sRGB error is white.")
+@click.option("--chunk", type=int, default=8192, show_default=True, help="Rays per chunk (bounds the memory).")
+@device_opt
+@json_opt
+@quiet_opt
+def evaluate(scene, views, truth, mask, crop, percentile, error_max, chunk, device, as_json, quiet):
+    """Affine-aligned PSNR/SSIM of SCENE's held-out views; eval/eval.json and comparison panels."""
+    from rawtool.stages import evaluate as stage
+
+    _check_device(device)
+    opts = stage.EvalOptions(views=list(views), truth=_view_files(truth, "--truth"), mask=_view_files(mask, "--mask"),
+                             crop=crop, percentile=percentile, error_max=error_max, chunk=chunk, device=device)
+    manifest = stage.run(Scene(scene), opts, progress=not quiet)
+    if as_json:
+        click.echo(json.dumps(manifest, indent=2))
+        return
+    summarise(manifest)
+    click.echo(f"  panels in {Path(scene) / 'eval' / 'panels'}/, metrics in {Path(scene) / 'eval' / 'eval.json'}")
+
+
+@main.command()
+@scene_arg
+@click.option("--planes", type=int, default=32, show_default=True, help="MPI planes, linear in disparity between the bounds.")
+@click.option("--samples-per-plane", type=int, default=4, show_default=True,
+              help="Density samples per plane's slab when baking the MPI.")
+@click.option("--focus-plane", type=float, help="Focus on this plane index (0 = farthest; fractional allowed).")
+@click.option("--focus-depth", type=float, help="Focus at this depth (scene units) [default: median depth of the image centre].")
+@click.option("--aperture", type=float, default=0.5, show_default=True,
+              help="Δr: blur radius in pixels per plane of distance from the focus plane (0: all in focus).")
+@click.option("--shift", type=float, nargs=2, default=(0.0, 0.0), show_default=True, metavar="DX DY",
+              help="Δd: lateral camera shift in pixels per plane index.")
+@click.option("--focus-pull", type=int, default=0, show_default=True,
+              help="Also render this many frames with the focus swept from far to near (+ MP4).")
+@size_opt
+@downscale_opt
+@exposure_opt
+@ev_opt
+@fps_opt
+@device_opt
+@json_opt
+@quiet_opt
+def defocus(scene, planes, samples_per_plane, focus_plane, focus_depth, aperture, shift, focus_pull, size, downscale,
+            exposure, ev, fps, device, as_json, quiet):
+    """Synthetic defocus of SCENE (supplement §7): bake a multiplane image once, then Algorithm 1."""
+    from rawtool.stages import defocus as stage
+
+    _check_device(device)
+    opts = stage.DefocusOptions(planes=planes, samples_per_plane=samples_per_plane, focus_plane=focus_plane,
+                                focus_depth=focus_depth, aperture=aperture, shift=tuple(shift), focus_pull=focus_pull,
+                                size=tuple(size) if size else None, downscale=downscale, exposure=exposure, ev=ev,
+                                fps=fps, device=device)
+    manifest = stage.run(Scene(scene), opts, progress=not quiet)
+    if as_json:
+        click.echo(json.dumps(manifest, indent=2))
+        return
+    summarise(manifest)
+    click.echo(f"  image: {Path(scene) / 'defocus' / 'defocus.png'}")
+
+
+def _check_device(device: str) -> None:
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RawtoolError("--device cuda: torch sees no CUDA device here; use --device cpu")

@@ -234,3 +234,74 @@ def c2w_to_opengl(c2w) -> np.ndarray:
     out = np.asarray(c2w, dtype=np.float64).copy()
     out[..., :3, :3] = out[..., :3, :3] @ OPENCV_TO_OPENGL
     return out
+
+
+# -- camera paths for rendering --------------------------------------------------------------------
+
+def look_at_c2w(centre, target, down) -> np.ndarray:
+    """The 4×4 c2w (OpenCV axes) of a camera at `centre` looking at `target`, its +y axis as
+    close to `down` as the viewing direction allows."""
+    forward = np.asarray(target, np.float64) - np.asarray(centre, np.float64)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(np.asarray(down, np.float64), forward)
+    right /= np.linalg.norm(right)
+    out = np.eye(4)
+    out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = right, np.cross(forward, right), forward, centre
+    return out
+
+
+def spiral_focus_depth(near: float, far: float) -> float:
+    """LLFF's focus depth of the spiral: 1/((1 - 0.75)/(0.9 near) + 0.75/(5 far)), a mean of
+    the near and far bounds in disparity weighted towards the near one."""
+    return 1.0 / (0.25 / (0.9 * near) + 0.75 / (5.0 * far))
+
+
+def spiral_path(c2w, near: float, far: float, n_frames: int, rotations: float = 2.0, z_rate: float = 0.5,
+                percentile: float = 90.0) -> np.ndarray:
+    """LLFF's `render_path_spiral` for forward-facing captures, in OpenCV axes (n_frames×4×4).
+
+    Around the average pose: camera centres on a spiral (x, y, z) = r ⊙ (cos θ, sin θ,
+    sin(z_rate θ)) in its frame, for θ over `rotations` turns, with radii r the `percentile`
+    of the cameras' absolute offsets from the average centre along its axes; every camera
+    looks at the point `spiral_focus_depth` ahead of the average pose.
+    """
+    c2w = np.asarray(c2w, dtype=np.float64)
+    avg = average_pose(c2w)
+    offsets = (c2w[:, :3, 3] - avg[:3, 3]) @ avg[:3, :3]
+    radii = np.percentile(np.abs(offsets), percentile, axis=0)
+    target = avg[:3, 3] + spiral_focus_depth(near, far) * avg[:3, 2]
+    poses = []
+    for theta in np.linspace(0.0, 2 * np.pi * rotations, n_frames, endpoint=False):
+        local = radii * np.array([np.cos(theta), np.sin(theta), np.sin(z_rate * theta)])
+        poses.append(look_at_c2w(avg[:3, 3] + avg[:3, :3] @ local, target, avg[:3, 1]))
+    return np.stack(poses) if poses else np.zeros((0, 4, 4))
+
+
+def ellipse_path(c2w, n_frames: int, percentile: float = 90.0) -> np.ndarray:
+    """mip-NeRF 360's `generate_ellipse_path` for 360° captures (n_frames×4×4, OpenCV axes).
+
+    Up is the cameras' mean up vector; the ellipse lies at the cameras' mean height over the
+    focus point (`focus_point`), along the principal axes of the camera centres projected on
+    the ground plane, with semi-axes their `percentile` absolute offsets; every camera looks at
+    the focus point.
+    """
+    c2w = np.asarray(c2w, dtype=np.float64)
+    down = c2w[:, :3, 1].mean(0)
+    down /= np.linalg.norm(down)
+    focus = focus_point(c2w)
+    rel = c2w[:, :3, 3] - focus
+    height = rel @ -down
+    flat = rel + height[:, None] * down
+    # Principal axes of the projected centres (the ground plane's two directions).
+    _, _, vt = np.linalg.svd(flat - flat.mean(0), full_matrices=False)
+    e1 = vt[0] - (vt[0] @ down) * down
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(-down, e1)
+    a = np.percentile(np.abs(flat @ e1), percentile)
+    b = np.percentile(np.abs(flat @ e2), percentile)
+    lift = focus - height.mean() * down
+    poses = []
+    for theta in np.linspace(0.0, 2 * np.pi, n_frames, endpoint=False):
+        centre = lift + a * np.cos(theta) * e1 + b * np.sin(theta) * e2
+        poses.append(look_at_c2w(centre, focus, down))
+    return np.stack(poses) if poses else np.zeros((0, 4, 4))

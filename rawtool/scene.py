@@ -74,6 +74,34 @@ ARTIFACTS = {
         "metrics": "metrics.csv",
         "report": "report.png",
     },
+    # The LDR-NeRF baseline (`rawtool train --mode ldr`), beside the RawNeRF run.
+    "train_ldr": {
+        "checkpoint": "checkpoint.pt",
+        "metrics": "metrics.csv",
+        "report": "report.png",
+    },
+    # One folder per frame set (`test`, `train`, `views`, `spiral`, `ellipse`).
+    "render": {
+        "camera": "{set}/camera/{frame}.exr",
+        "linear": "{set}/linear/{frame}.exr",
+        "depth": "{set}/depth/{frame}.exr",
+        "opacity": "{set}/opacity/{frame}.exr",
+        "png": "{set}/png/{frame}.png",
+        "video": "{set}.mp4",
+    },
+    "eval": {
+        "json": "eval.json",
+        "panel": "panels/{view}.png",
+    },
+    "defocus": {
+        "mpi": "mpi.npz",
+        "exr": "defocus.exr",
+        "png": "defocus.png",
+        "sharp": "all_in_focus.png",
+        "pull_exr": "focus_pull/exr/{frame}.exr",
+        "pull_png": "focus_pull/png/{frame}.png",
+        "video": "focus_pull.mp4",
+    },
 }
 
 
@@ -136,6 +164,12 @@ class StageSpec:
     summary: str
     inputs: Callable[["Scene"], list[Path]]
     upstream: tuple[str, ...] = ()
+    command: str | None = None  # the command that writes it, when not `rawtool NAME`
+
+    def command_for(self, root) -> str:
+        """The command line that makes this stage for the scene at `root`."""
+        word, *options = (self.command or self.name).split()
+        return " ".join(["rawtool", word, str(root), *options])
 
 
 class Scene:
@@ -201,9 +235,8 @@ class Scene:
         """The manifest of an upstream stage, or a one-line error naming the command to run."""
         m = self.read_manifest(stage)
         if m is None:
-            raise RawtoolError(
-                f"{self.stage_dir(stage) / MANIFEST}: missing; run `rawtool {stage} {self.root}` first"
-            )
+            command = STAGES[stage].command_for(self.root) if stage in STAGES else f"rawtool {stage} {self.root}"
+            raise RawtoolError(f"{self.stage_dir(stage) / MANIFEST}: missing; run `{command}` first")
         return m
 
     def load_ingest(self):
@@ -279,8 +312,17 @@ STAGES: dict[str, StageSpec] = {
                   _manifests_input("poses"), upstream=("poses",)),
         StageSpec("train", "RawNeRF (or the LDR baseline) trained on the scene",
                   _manifests_input("ingest", "poses", "bounds"), upstream=("ingest", "poses", "bounds")),
+        StageSpec("train_ldr", "the LDR-NeRF baseline, for comparison",
+                  _manifests_input("ingest", "poses", "bounds"), upstream=("ingest", "poses", "bounds"),
+                  command="train --mode ldr"),
         StageSpec("tonemap", "postprocessed sRGB previews (supplement §4.3)",
                   _manifests_input("ingest"), upstream=("ingest",)),
+        StageSpec("render", "HDR renders (EXR), depth, opacity, tonemapped PNG, MP4 of camera paths",
+                  _manifests_input("train"), upstream=("train",)),
+        StageSpec("eval", "affine-aligned PSNR/SSIM of held-out views, comparison panels",
+                  _manifests_input("train", "train_ldr", "synth"), upstream=("train", "train_ldr")),
+        StageSpec("defocus", "synthetic defocus from a multiplane image (supplement §7)",
+                  _manifests_input("train"), upstream=("train",)),
     )
 }
 

@@ -52,3 +52,50 @@ def assert_one_line_error(result, *needles):
     assert "Traceback" not in result.output
     for n in needles:
         assert n in lines[0], lines[0]
+
+
+def ship_true_poses(scene: Scene) -> None:
+    """Write the synthetic cameras as the scene's LLFF `poses_bounds.npy`, so that `poses`
+    reads them instead of running COLMAP (fast and exact, for tests past the poses stage)."""
+    import json
+
+    import numpy as np
+
+    from rawtool.io import colmap
+
+    gt = json.loads(scene.artifact("synth", "cameras").read_text())
+    c2w = np.stack([v["camera"]["c2w"] for v in gt["views"]])
+    near_far = np.array([[0.9 * v["depth_range"][0], 1.1 * v["depth_range"][1]] for v in gt["views"]])
+    cam = gt["views"][0]["camera"]
+    colmap.write_poses_bounds(scene.poses_bounds, c2w, near_far, cam["height"], cam["width"], cam["fx"])
+
+
+def train_small(scene: Scene, steps: int = 120, mode: str = "raw", seed: int = 0) -> dict:
+    """`rawtool train` on a tiny configuration (low resolution, few samples): seconds, not minutes."""
+    from dataclasses import replace
+
+    from rawtool.stages import train
+    from test_nerf_trainer import SMALL
+
+    def small_config(opts, space=None, width=None, height=None):
+        return replace(SMALL, steps=opts.steps, batch_rays=opts.batch_rays, growth=(steps // 3,), seed=opts.seed,
+                       mode=opts.mode, time_budget=None)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train.TrainOptions, "train_config", small_config)
+        opts = train.TrainOptions(steps=steps, time_budget=None, batch_rays=512, eval_views=1, mode=mode, seed=seed)
+        return train.run(scene, opts, progress=False)
+
+
+@pytest.fixture(scope="session")
+def trained_scene(tmp_path_factory) -> Scene:
+    """8 views, 64×48, true poses shipped, trained for a few seconds (view_000 held out)."""
+    from rawtool.stages import bounds, ingest, poses
+
+    scene = make_scene(tmp_path_factory.mktemp("trained") / "s", views=8, width=64, height=48)
+    ship_true_poses(scene)
+    ingest.run(scene, progress=False)
+    poses.run(scene, progress=False)
+    bounds.run(scene)
+    train_small(scene)
+    return scene

@@ -54,3 +54,39 @@ def test_psnr_formula_and_mask():
     mask[5:] = True
     assert psnr(x, y, mask) == float("inf")
     assert psnr(x, y, ~mask) == pytest.approx(20.0)
+
+
+def test_bayer_alignment_recovers_a_gain_and_offset_per_rggb_plane():
+    from rawtool.raw.align import align_raw
+
+    rng = np.random.default_rng(4)
+    truth = rng.random((16, 20)).astype(np.float32)
+    pred = truth.copy()
+    for (py, px), (a, b) in zip([(0, 0), (0, 1), (1, 0), (1, 1)], [(2.0, 0.1), (0.5, -0.2), (1.5, 0.05), (3.0, 0.3)]):
+        pred[py::2, px::2] = a * truth[py::2, px::2] + b
+    np.testing.assert_allclose(align_raw(pred, truth), truth, atol=1e-5)
+    # a camera-RGB prediction against a mosaic truth is mosaicked first
+    rgb = np.stack([truth * 2 + 0.1] * 3, -1)
+    np.testing.assert_allclose(align_raw(rgb, truth, pattern=[[0, 1], [1, 2]]), truth, atol=1e-5)
+
+
+def test_perfect_prediction_aligns_exactly_and_scores_infinite_psnr():
+    from rawtool.raw.align import align_raw, raw_to_display, truth_white
+
+    rng = np.random.default_rng(5)
+    truth = rng.random((12, 10, 3)).astype(np.float32)
+    assert np.array_equal(align_raw(truth, truth), truth)
+    m = np.eye(3, dtype=np.float32)
+    white = truth_white(truth, m)
+    assert psnr(raw_to_display(align_raw(truth, truth), m, white), raw_to_display(truth, m, white)) == float("inf")
+
+
+def test_masked_ssim_is_the_map_mean_over_the_mask():
+    rng = np.random.default_rng(6)
+    x = rng.random((32, 32, 3))
+    y = x.copy()
+    y[:, 16:] = rng.random((32, 16, 3))
+    left = np.zeros((32, 32), bool)
+    left[:, :8] = True
+    assert ssim(x, y, left) == pytest.approx(1.0, abs=1e-6)
+    assert ssim(x, y) < 0.9

@@ -148,3 +148,37 @@ def test_transform_c2w_keeps_rotations_orthonormal():
     for m in out:
         np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(out[:, :3, 3], 3.0 * cams[:, :3, 3] @ axis_angle([1, 2, 3], 40).T + 1, atol=1e-12)
+
+
+def test_spiral_path_circles_the_average_pose_looking_at_the_focus_depth():
+    cams = c2w_stack(forward_facing_cameras(16, 64, 48))
+    near, far = 2.0, 8.0
+    path = g.spiral_path(cams, near, far, 20)
+    avg = g.average_pose(cams)
+    assert path.shape == (20, 4, 4)
+    for p in path:  # orthonormal, right-handed OpenCV axes
+        np.testing.assert_allclose(p[:3, :3].T @ p[:3, :3], np.eye(3), atol=1e-9)
+        assert np.linalg.det(p[:3, :3]) == pytest.approx(1.0)
+    target = avg[:3, 3] + g.spiral_focus_depth(near, far) * avg[:3, 2]
+    for p in path:
+        to_target = target - p[:3, 3]
+        np.testing.assert_allclose(p[:3, 2], to_target / np.linalg.norm(to_target), atol=1e-9)
+    offsets = (path[:, :3, 3] - avg[:3, 3]) @ avg[:3, :3]
+    radii = np.percentile(np.abs((cams[:, :3, 3] - avg[:3, 3]) @ avg[:3, :3]), 90, axis=0)
+    assert np.all(np.abs(offsets) <= radii + 1e-9) and np.abs(offsets[:, 0]).max() == pytest.approx(radii[0])
+    assert near < g.spiral_focus_depth(near, far) < far
+
+
+def test_ellipse_path_orbits_the_focus_point():
+    cams = c2w_stack(orbit_cameras(24, 64, 48))
+    path = g.ellipse_path(cams, 30)
+    focus = g.focus_point(cams)
+    assert path.shape == (30, 4, 4)
+    for p in path:
+        to_focus = focus - p[:3, 3]
+        np.testing.assert_allclose(p[:3, 2], to_focus / np.linalg.norm(to_focus), atol=1e-9)
+    r_path = np.linalg.norm(path[:, :3, 3] - focus, axis=-1)
+    r_cams = np.linalg.norm(cams[:, :3, 3] - focus, axis=-1)
+    assert 0.8 * r_cams.min() < r_path.min() and r_path.max() < 1.2 * r_cams.max()
+    # the cameras' up stays up
+    assert np.all(path[:, :3, 1] @ cams[:, :3, 1].mean(0) > 0.5)

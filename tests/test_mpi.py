@@ -118,3 +118,81 @@ def test_planes_linear_in_disparity():
     disp = 1 / d
     assert torch.allclose(disp[1:] - disp[:-1], (disp[1] - disp[0]).expand(3))
     assert focus_index(float(d[2]), 1.0, 10.0, 4) == pytest.approx(2.0)
+
+
+# -- baking an MPI from a radiance field -------------------------------------------------------
+
+from nerf.mpi import bake_mpi, over_composite, slab_disparities, u_at_depth  # noqa: E402
+from nerf.rays import make_cameras, ndc_space_for  # noqa: E402
+from nerf.render import compositing_weights  # noqa: E402
+from nerf.views import view_rays  # noqa: E402
+
+NEAR, FAR = 2.0, 8.0
+
+
+def reference_camera(w=16, h=12):
+    cams = make_cameras(np.eye(4)[None], [[20.0, 20.0, w / 2, h / 2]], w, h)
+    return cams, ndc_space_for(cams, NEAR, FAR)
+
+
+def ndc_u(space, z):
+    """u of reference depth z in NDC, analytically: s = 1 - near/z, linear in u."""
+    s0, s1 = space.s_range
+    return (1 - space.near / z - s0) / (s1 - s0)
+
+
+def test_u_at_depth_inverts_the_space_depth():
+    cams, space = reference_camera()
+    o, d = view_rays(cams, 0)
+    rays = space.prepare(o, d)
+    z = torch.linspace(NEAR, FAR, 7).expand(len(o), 7).contiguous()
+    torch.testing.assert_close(u_at_depth(space, rays, z), ndc_u(space, z), atol=1e-6, rtol=0)
+
+
+def test_over_compositing_the_baked_planes_is_the_volume_render():
+    cams, space = reference_camera()
+    o, d = view_rays(cams, 0)
+
+    def density(p):
+        return 3.0 * (1 + torch.sin(3 * p[:, 0] + 2 * p[:, 1] + 5 * p[:, 2]))
+
+    def colour(p, dirs):
+        return torch.stack([1 + p[:, 0] ** 2, 2 + p[:, 2], torch.exp(p[:, 1])], -1)
+
+    n, k = 6, 3
+    c, a = bake_mpi(space, density, colour, o, d, NEAR, FAR, n, k)
+    assert c.shape == (n, len(o), 3) and a.shape == (n, len(o))
+    # Direct reference: the same n·k intervals (analytic NDC u of the slab edges), composited at once.
+    z = 1 / slab_disparities(NEAR, FAR, n, k).flip(0)
+    u = ndc_u(space, z.float()).expand(len(o), -1)
+    rays = space.prepare(o, d)
+    mid = 0.5 * (u[:, 1:] + u[:, :-1])
+    p = space.points(rays, mid)
+    sigma = density(p.reshape(-1, 3)).reshape(len(o), -1)
+    w = compositing_weights(sigma, space.lengths(rays, u[:, :-1], u[:, 1:]))
+    expected = (w[..., None] * colour(p.reshape(-1, 3), None).reshape(len(o), -1, 3)).sum(1)
+    got = over_composite(c[:, :, None], a[:, :, None])[:, 0]
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_an_opaque_wall_lands_on_its_plane_and_stays_sharp_in_focus():
+    cams, space = reference_camera(24, 18)
+    o, d = view_rays(cams, 0)
+    n = 8
+    wall = n - 1 - 3  # the wall's plane index, counted from the back
+    z_wall = float(plane_depths(NEAR, FAR, n)[wall])
+
+    def density(p):
+        z = space.depth(None, (p[:, 2] + 1) / 2)
+        return torch.where(z >= z_wall, 1e6, 0.0)
+
+    def colour(p, dirs):  # NDC x, y are constant along a reference-camera ray: a texture on the wall
+        return torch.stack([1.5 + torch.sin(9 * p[:, 0]), 2 + torch.cos(7 * p[:, 1]), 0.5 + 0 * p[:, 0]], -1)
+
+    c, a = bake_mpi(space, density, colour, o, d, NEAR, FAR, n, 4)
+    c, a = c.reshape(n, 18, 24, 3), a.reshape(n, 18, 24)
+    assert torch.all(a[wall] == 1) and torch.all(a[wall + 1:] == 0)
+    sharp = over_composite(c, a)
+    torch.testing.assert_close(sharp, c[wall])
+    torch.testing.assert_close(defocus(c, a, wall, 2.0), sharp)  # in focus: unchanged by any aperture
+    assert (defocus(c, a, n - 1, 2.0) - sharp).abs().max() > 0.1  # out of focus: blurred

@@ -1,9 +1,12 @@
-"""Image files through OpenImageIO: EXR (lossless float/half, with metadata), PNG, JPEG.
+"""Image files through OpenImageIO: EXR (lossless float/half, with metadata), PNG, JPEG;
+MP4 through an ffmpeg executable when one is available.
 
 Every writer is atomic (temp file beside the target, then rename). Arrays are H×W or H×W×C.
 """
 
 import json
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +19,11 @@ ATTRIBUTE_PREFIX = "rawtool:"
 
 
 def _write(path: Path, pixels: np.ndarray, fmt: str, attributes: dict | None = None, **spec_attrs) -> None:
+    pixels = np.asarray(pixels)
+    if pixels.ndim == 2:  # OpenImageIO misreads 2-D arrays (garbage pixels): give it H×W×1
+        pixels = pixels[..., None]
     pixels = np.ascontiguousarray(pixels)
-    h, w = pixels.shape[:2]
-    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    h, w, channels = pixels.shape
     with atomic_path(Path(path)) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
@@ -74,3 +79,38 @@ def read_image(path) -> np.ndarray:
     """Read any 8/16-bit image as H×W×C float32 in [0, 1]."""
     pixels, _ = read_exr(path)
     return pixels
+
+
+def video_encoder() -> tuple[str, str] | None:
+    """(source, path) of an ffmpeg executable: the one bundled by the optional `imageio-ffmpeg`
+    package, else `ffmpeg` on PATH; None when there is neither (OpenImageIO writes no MP4)."""
+    try:
+        import imageio_ffmpeg
+
+        return "imageio-ffmpeg", imageio_ffmpeg.get_ffmpeg_exe()
+    except (ImportError, RuntimeError):
+        pass
+    exe = shutil.which("ffmpeg")
+    return ("PATH", exe) if exe else None
+
+
+def write_mp4(path, frames, fps: float = 24.0, encoder: str | None = None) -> None:
+    """Write uint8 H×W×3 frames as an H.264 MP4 (yuv420p, quality crf 18), padding odd sizes
+    by one edge pixel (yuv420p needs even ones). `encoder` is the ffmpeg path (default:
+    `video_encoder()`)."""
+    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
+    if encoder is None:
+        found = video_encoder()
+        if found is None:
+            raise RawtoolError(f"{path}: no ffmpeg to write MP4 (pip install imageio-ffmpeg, or put ffmpeg on PATH)")
+        encoder = found[1]
+    h, w = frames[0].shape[:2]
+    ph, pw = h + h % 2, w + w % 2
+    cmd = [encoder, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{pw}x{ph}",
+           "-r", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18",
+           "-movflags", "+faststart"]
+    with atomic_path(Path(path)) as tmp:
+        data = b"".join(np.pad(f, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge").tobytes() for f in frames)
+        r = subprocess.run(cmd + ["-f", "mp4", str(tmp)], input=data, capture_output=True)
+        if r.returncode != 0:
+            raise RawtoolError(f"{path}: ffmpeg failed ({r.stderr.decode(errors='replace').strip()[-200:]})")

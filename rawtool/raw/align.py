@@ -2,14 +2,15 @@
 
 Conventions: `x` is the ground truth, `y` the image matched to it, both H×W×C (colour last)
 or H×W mosaics (aligned per 2×2 CFA plane, i.e. per RGGB plane with the greens apart).
-Metrics take display images in [0, 1].
+Metrics take display images in [0, 1]. Raw images are camera RGB (H×W×3) or Bayer mosaics
+(H×W, with their CFA `pattern`); `raw_to_rgb` is the 3×3 camera RGB → linear sRGB matrix.
 """
 
 import numpy as np
-import torch
 from skimage.metrics import structural_similarity
 
-from rawtool.raw.tonemap import exposure_white, tonemap
+from rawtool.raw.cfa import demosaic_bilinear, mosaic
+from rawtool.raw.tonemap import exposure_white, linear_rgb, tonemap
 
 
 def affine_fit(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
@@ -59,11 +60,49 @@ def psnr(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float("inf") if mse == 0 else float(-10 * np.log10(mse))
 
 
-def ssim(x: np.ndarray, y: np.ndarray) -> float:
-    """Structural similarity of two H×W×3 display images (scikit-image, Gaussian window, σ = 1.5)."""
-    return float(structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
-                                       channel_axis=-1, gaussian_weights=True, sigma=1.5,
-                                       use_sample_covariance=False))
+def ssim(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Structural similarity of two H×W×3 display images (scikit-image, Gaussian window, σ = 1.5),
+    the SSIM map's mean over `mask` (H×W bool) when given."""
+    value, full = structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
+                                        channel_axis=-1, gaussian_weights=True, sigma=1.5,
+                                        use_sample_covariance=False, full=True)
+    if mask is None:
+        return float(value)
+    return float(full.mean(-1)[np.asarray(mask, bool)].mean())
+
+
+def align_raw(pred: np.ndarray, truth: np.ndarray, pattern=None) -> np.ndarray:
+    """A raw image matched to a raw ground truth in the truth's own domain (eqs. 29-30).
+
+    A mosaic truth (H×W): the prediction (camera RGB, or a mosaic) is mosaicked through
+    `pattern` and aligned per RGGB plane (the supplement's choice for raw outputs). A camera-RGB
+    truth (H×W×3, e.g. a synthetic view): the prediction (demosaiced bilinearly if a mosaic)
+    is aligned per colour channel. Returns an image shaped like `truth`.
+    """
+    pred, truth = np.asarray(pred, np.float32), np.asarray(truth, np.float32)
+    if truth.ndim == 2:
+        return affine_align_bayer(pred if pred.ndim == 2 else mosaic(pred, np.asarray(pattern)), truth)
+    if pred.ndim == 2:
+        pred = demosaic_bilinear(pred, pattern).numpy()
+    return affine_align(pred, truth)
+
+
+def raw_to_display(raw: np.ndarray, raw_to_rgb, white: float, pattern=None) -> np.ndarray:
+    """The standard postprocessing (§4.3 steps 4-9) of a raw image with a given exposure
+    `white`: float H×W×3 sRGB in [0, 1]."""
+    rgb = linear_rgb(np.ascontiguousarray(raw, dtype=np.float32), pattern, np.asarray(raw_to_rgb, np.float32))
+    return tonemap(rgb, exposure=white)[0].numpy()
+
+
+def truth_white(truth: np.ndarray, raw_to_rgb, pattern=None, p: float = 97.0) -> float:
+    """The display exposure of a raw ground truth: the p-th percentile of its linear sRGB (eq. 25)."""
+    rgb = linear_rgb(np.ascontiguousarray(truth, dtype=np.float32), pattern, np.asarray(raw_to_rgb, np.float32))
+    return exposure_white(rgb, p)
+
+
+def align_srgb(pred_srgb: np.ndarray, truth_srgb: np.ndarray) -> np.ndarray:
+    """An sRGB output (the LDR baseline) matched per RGB plane to the sRGB truth, clipped to [0, 1]."""
+    return np.clip(affine_align(pred_srgb, truth_srgb), 0, 1)
 
 
 def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarray | None, p: float = 97.0) -> float:
@@ -74,10 +113,7 @@ def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarra
     exposure (its p-th percentile); sRGB renders (`raw_to_rgb` None, the LDR baseline) are
     aligned per channel in sRGB against the sRGB truth.
     """
-    aligned = affine_align(pred, truth)
     if raw_to_rgb is None:
-        return psnr(np.clip(aligned, 0, 1), truth)
-    m = np.asarray(raw_to_rgb, np.float32).T
-    truth_rgb, pred_rgb = torch.from_numpy(truth @ m), torch.from_numpy(aligned @ m)
-    white = exposure_white(truth_rgb, p)
-    return psnr(tonemap(pred_rgb, exposure=white)[0].numpy(), tonemap(truth_rgb, exposure=white)[0].numpy())
+        return psnr(align_srgb(pred, truth), truth)
+    white = truth_white(truth, raw_to_rgb, None, p)
+    return psnr(raw_to_display(align_raw(pred, truth), raw_to_rgb, white), raw_to_display(truth, raw_to_rgb, white))

@@ -1,4 +1,4 @@
-"""`rawtool report`: error against run time from `train/metrics.csv`, as a plot and a table."""
+"""`rawtool report`: error against run time from `train/metrics.csv` (or `train_ldr/`), as a plot and a table."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, atomic_path
 
 
-def read_metrics(scene: Scene) -> list[dict]:
-    """The rows of train/metrics.csv as floats (empty cells → nan)."""
-    scene.require("train")
-    path = scene.artifact("train", "metrics")
+def read_metrics(scene: Scene, stage: str = "train") -> list[dict]:
+    """The rows of the stage's metrics.csv as floats (empty cells → nan)."""
+    scene.require(stage)
+    path = scene.artifact(stage, "metrics")
     if not path.is_file():
         raise RawtoolError(f"{path}: missing; rerun `rawtool train {scene.root}`")
     with open(path) as f:
@@ -32,14 +32,14 @@ def table(rows: list[dict], lines: int = 10) -> str:
     return "\n".join(out)
 
 
-def plot(scene: Scene, rows: list[dict]) -> str:
-    """Write train/report.png: PSNR (train batch and held-out) against training seconds."""
+def plot(scene: Scene, rows: list[dict], stage: str = "train") -> str:
+    """Write the stage's report.png: PSNR (train batch and held-out) against training seconds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    m = scene.require("train")
+    m = scene.require(stage)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     t = [r["wall_s"] for r in rows]
     ax.plot(t, [r["train_psnr"] for r in rows], lw=1, alpha=0.6, label="train batch (vs noisy targets)")
@@ -55,16 +55,16 @@ def plot(scene: Scene, rows: list[dict]) -> str:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    out = scene.artifact("train", "report")
+    out = scene.artifact(stage, "report")
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return str(out)
 
 
-def run(scene: Scene) -> tuple[str, str]:
-    """(path of the plot, text table)."""
-    rows = read_metrics(scene)
+def run(scene: Scene, stage: str = "train") -> tuple[str, str]:
+    """(path of the plot, text table) of `train` (RawNeRF) or `train_ldr` (the LDR baseline)."""
+    rows = read_metrics(scene, stage)
     if not rows:
-        raise RawtoolError(f"{scene.artifact('train', 'metrics')}: no rows yet")
-    return plot(scene, rows), table(rows)
+        raise RawtoolError(f"{scene.artifact(stage, 'metrics')}: no rows yet")
+    return plot(scene, rows, stage), table(rows)

@@ -20,13 +20,12 @@ import torch
 from nerf import trainer
 from nerf.views import render_view
 from nerf.losses import training_mask
-from nerf.rays import colmap_camera, contracted_space_for, make_cameras, ndc_space_for
-from rawtool.errors import RawtoolError
-from rawtool.io.images import read_exr
+from nerf.rays import contracted_space_for, ndc_space_for
 from rawtool.raw.align import aligned_srgb_psnr
 from rawtool.raw.cfa import demosaic_bilinear
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter, fingerprint
+from rawtool.stages.views import ground_truth, load_views, split
 
 TRAIN_OPTIONS = ("steps", "time_budget", "device", "seed", "mode", "regulariser", "regulariser_weight",
                  "regulariser_anneal", "batch_rays", "eval_every_s", "checkpoint_every_s")
@@ -44,7 +43,7 @@ class TrainOptions:
     regulariser: str = "weight_variance"
     regulariser_weight: float = 1e-2
     regulariser_anneal: float = 0.0
-    batch_rays: int = 4096
+    batch_rays: int = 2048
     eval_every_s: float = 30.0
     checkpoint_every_s: float = 30.0
     holdout_every: int = 8
@@ -52,68 +51,32 @@ class TrainOptions:
     border: int = 4
     eval_views: int = 3
 
-    def train_config(self) -> trainer.TrainConfig:
+    def train_config(self, space, width: int, height: int) -> trainer.TrainConfig:
+        """The trainer's configuration: these options, the field sized for the space and image."""
         known = {f.name for f in fields(trainer.TrainConfig)}
-        return trainer.TrainConfig(**{k: getattr(self, k) for k in TRAIN_OPTIONS if k in known})
+        cfg = trainer.TrainConfig(**{k: getattr(self, k) for k in TRAIN_OPTIONS if k in known})
+        return trainer.sized(cfg, trainer.resolution_for(space, width, height))
 
 
-def split(names: list[str], every: int, named: list[str]) -> tuple[list[int], list[int]]:
-    """(train, test) indices: the named views, else every `every`-th view (0, 8, 16, …)."""
-    test = [i for i, n in enumerate(names) if n in set(named)] if named else list(range(0, len(names), every))
-    unknown = set(named) - set(names)
-    if unknown:
-        raise RawtoolError(f"--holdout: no registered view named {sorted(unknown)[0]!r}")
-    train = [i for i in range(len(names)) if i not in set(test)]
-    if not train:
-        raise RawtoolError("every view is held out; hold out fewer (--holdout-every, --holdout)")
-    return train, test
-
-
-def _cameras(poses: dict, views: list[dict], width: int, height: int):
-    cam = poses["camera"]
-    params = {"SIMPLE_PINHOLE": ["fx", "cx", "cy"], "PINHOLE": ["fx", "fy", "cx", "cy"],
-              "SIMPLE_RADIAL": ["fx", "cx", "cy", "k1"], "RADIAL": ["fx", "cx", "cy", "k1", "k2"],
-              "OPENCV": ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]}[cam["model"]]
-    intr, dist = colmap_camera(cam["model"], [cam[p] for p in params])
-    # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
-    sx, sy = width / cam["width"], height / cam["height"]
-    intr = [intr[0] * sx, intr[1] * sy, intr[2] * sx, intr[3] * sy]
-    c2w = np.stack([np.asarray(v["c2w"]) for v in views])
-    return make_cameras(c2w, np.tile(intr, (len(views), 1)), width, height, np.tile(dist, (len(views), 1)))
-
-
-def _ground_truth(scene: Scene, name: str):
-    path = scene.artifact("synth", "linear", view=name)
-    return read_exr(path)[0] if path.is_file() else None
+def stage_name(mode: str) -> str:
+    """The stage folder of a run: `train` for RawNeRF, `train_ldr` for the LDR baseline (so
+    the two can sit side by side for `rawtool eval`)."""
+    return "train" if mode == "raw" else "train_ldr"
 
 
 def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
     """Train on the scene; returns the manifest (resuming an interrupted run of the same options)."""
-    bayer, saturated, frames, ingest_m = scene.load_ingest()
-    scene.require("poses")
-    bounds_m = scene.require("bounds")
-    poses = json.loads(scene.artifact("poses", "cameras").read_text())
-    bounds = json.loads(scene.artifact("bounds", "bounds").read_text())
-    by_name = {f["name"]: f for f in frames}
-    views = [v for v in poses["views"] if v["name"] in by_name]
-    if len(views) < 2:
-        raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: fewer than 2 posed views match "
-                           f"the ingested frames; rerun `rawtool poses {scene.root}`")
-    names = [v["name"] for v in views]
+    views = load_views(scene)
+    ingest_m, bounds_m = scene.read_manifest("ingest"), scene.read_manifest("bounds")
+    names, frame, cameras, pattern = views.names, views.frames, views.cameras, views.pattern
     train_idx, test_idx = split(names, opts.holdout_every, opts.holdout)
-    linear = bayer.ndim == 4
-    h, w = bayer.shape[1:3]
-    cameras = _cameras(poses, views, w, h)
-    frame = [by_name[n] for n in names]
-    stack = torch.from_numpy(np.stack([np.asarray(bayer[f["index"]]) for f in frame]))
-    sat = torch.from_numpy(np.stack([np.asarray(saturated[f["index"]]) for f in frame]))
+    linear = pattern is None
+    h, w = views.bayer.shape[1:3]
+    stack = torch.from_numpy(np.stack([views.noisy(i) for i in range(len(names))]))
+    sat = torch.from_numpy(np.stack([np.asarray(views.saturated[f["index"]]) for f in frame]))
     if linear:
         sat = sat.any(-1)
-    pattern = None if linear else tuple(map(tuple, frame[0]["metadata"]["cfa_pattern"]))
-    ratio = torch.tensor([f["exposure_ratio"] for f in frame])
-    shutter = torch.tensor([f["shutter_index"] for f in frame])
-    multi_exposure = bool(ingest_m["decisions"]["exposure_scaling"]["value"])
-    raw_to_rgb = np.asarray(frame[0]["raw_to_rgb"])
+    ratio, shutter, multi_exposure, raw_to_rgb = views.ratio, views.shutter, views.multi_exposure, views.raw_to_rgb
 
     if opts.mode == "ldr":
         # The LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure.
@@ -127,9 +90,8 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
     else:
         targets = stack
 
-    layout = bounds["normalisation"]["layout"]
-    near, far = bounds["scene"]["near"], bounds["scene"]["far"]
-    space = ndc_space_for(cameras, near, far) if layout == "forward" else contracted_space_for(cameras)
+    layout = views.layout
+    space = ndc_space_for(cameras, views.near, views.far) if layout == "forward" else contracted_space_for(cameras)
     use_saturation = bool(sat.any())
     mask = training_mask(h, w, opts.border, sat if use_saturation else None)
     sel = torch.tensor(train_idx)
@@ -142,7 +104,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         shutter=shutter[sel] if multi_exposure and opts.mode == "raw" else None,
     )
 
-    truths = {i: _ground_truth(scene, names[i]) for i in test_idx[: opts.eval_views]}
+    truths = {i: ground_truth(scene, names[i]) for i in test_idx[: opts.eval_views]}
     against = "clean ground truth (synth)" if all(t is not None for t in truths.values()) else "noisy held-out frames"
 
     def reference(i):
@@ -163,10 +125,11 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
                 scores.append(aligned_srgb_psnr(pred, reference(i), raw_to_rgb))
         return float(np.mean(scores))
 
-    config = {**asdict(opts), "train_config": asdict(opts.train_config())}
+    train_config = opts.train_config(space, w, h)
+    config = {**asdict(opts), "train_config": asdict(train_config)}
     upstream = [scene.stage_dir(s) / "manifest.json" for s in ("ingest", "poses", "bounds")]
     run_key = json.dumps({"config": config, "inputs": [fingerprint(p)["sha256"] for p in upstream]}, sort_keys=True)
-    with StageWriter(scene, "train", config, resume_key=run_key) as wr:
+    with StageWriter(scene, stage_name(opts.mode), config, resume_key=run_key) as wr:
         wr.record_inputs(upstream)
         wr.decide("exposure_scaling", data.ratio is not None,
                   ingest_m["decisions"]["exposure_scaling"]["why"] if opts.mode == "raw"
@@ -184,7 +147,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         resumed = wr.resumed and (wr.dir() / trainer.CHECKPOINT).is_file()
         bar = _progress_bar(opts, progress)
         t0 = time.perf_counter()
-        result = trainer.train(data, space, opts.train_config(), wr.dir(), evaluate=evaluate,
+        result = trainer.train(data, space, train_config, wr.dir(), evaluate=evaluate,
                                progress=bar.update if bar else None)
         if bar:
             bar.close()

@@ -1,0 +1,251 @@
+"""`rawtool eval`: affine-aligned PSNR and SSIM of held-out views, and comparison panels.
+
+Per view (the training run's held-out views, or those named): the RawNeRF render, the LDR
+baseline's render (when `rawtool train --mode ldr` has written `train_ldr/`) and the noisy
+input, each compared with the ground truth:
+- ground truth: a clean frame the user names (`--truth VIEW=FILE`, a DNG or an EXR in camera
+  RGB at any scale: the paper's tripod-merged frames), else the clean synthetic view of
+  `synth`, else the noisy held-out frame itself (the manifest says which);
+- alignment (supplement eqs. 29-30) in the truth's own domain: per RGGB plane for a mosaic
+  truth, per colour channel for a camera-RGB truth; then the standard postprocessing (§4.3)
+  with the truth's exposure (its 97th percentile). The LDR baseline renders sRGB: it is
+  aligned per RGB plane against the tonemapped truth;
+- metrics in sRGB after cropping `crop` pixels at each border: PSNR and SSIM (scikit-image),
+  unmasked, and masked where a foreground mask exists (`--mask VIEW=PNG`, non-zero =
+  foreground, or the truth EXR's alpha channel).
+Renders are made at each view's own exposure, at full size.
+
+`eval.json`: per view and method {"unmasked": {psnr, ssim, psnr_infinite}, "masked": … or
+null}, and their means over views. JSON has no infinity: a PSNR is written as null with
+`psnr_infinite: true` when the aligned image equals the truth exactly. Panels: `panels/VIEW.png`,
+noisy input | LDR baseline | RawNeRF | ground truth | error map of RawNeRF.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nerf.views import render_image
+from rawtool.errors import RawtoolError
+from rawtool.io.dng import read_metadata, read_pixels
+from rawtool.io.images import read_exr, read_image
+from rawtool.raw.align import align_raw, align_srgb, psnr, raw_to_display, ssim, truth_white
+from rawtool.raw.levels import normalise
+from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, write_json_atomic
+from rawtool.stages.views import PosedViews, ground_truth, load_trained, trained_run
+
+METHODS = ("noisy_input", "ldr_baseline", "rawnerf")
+LABELS = {"noisy_input": "noisy input", "ldr_baseline": "LDR baseline", "rawnerf": "RawNeRF"}
+
+
+@dataclass
+class EvalOptions:
+    """Options of `rawtool eval`."""
+
+    views: list = field(default_factory=list)  # default: the training run's held-out views
+    truth: dict = field(default_factory=dict)  # view → clean DNG / EXR file
+    mask: dict = field(default_factory=dict)  # view → foreground mask PNG
+    crop: int = 16
+    percentile: float = 97.0
+    error_max: float = 0.2
+    chunk: int = 8192
+    device: str = "cpu"
+
+
+def read_truth(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(raw truth, alpha or None) of a user's clean frame: a DNG (normalised by eq. 22: a
+    mosaic, or H×W×3 for linear DNGs) or an EXR (camera RGB H×W×3, or a 1-channel mosaic;
+    a 4th channel is a foreground mask)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RawtoolError(f"{path}: no such file (--truth)")
+    if path.suffix.lower() == ".exr":
+        pixels, _ = read_exr(path)
+        if pixels.ndim == 3 and pixels.shape[2] == 1:
+            return pixels[..., 0], None
+        if pixels.ndim == 2:
+            return pixels, None
+        return pixels[..., :3], (pixels[..., 3] if pixels.shape[2] > 3 else None)
+    sidecar = path.with_suffix(".json")
+    meta = read_metadata(path, sidecar if sidecar.is_file() else None)
+    return normalise(read_pixels(path, meta), meta.black_level, meta.white_level), None
+
+
+def metrics(display: np.ndarray, truth: np.ndarray, mask: np.ndarray | None) -> dict:
+    """{"unmasked": …, "masked": … or None}, each {psnr (None when infinite), psnr_infinite, ssim}."""
+
+    def entry(m):
+        p = psnr(display, truth, m)
+        return {"psnr": None if math.isinf(p) else p, "psnr_infinite": math.isinf(p), "ssim": ssim(display, truth, m)}
+
+    return {"unmasked": entry(None), "masked": entry(mask) if mask is not None and mask.any() else None}
+
+
+def mean_metrics(per_view: list[dict]) -> dict | None:
+    """Means over views of `metrics` entries (PSNR infinite when any view's is)."""
+    out = {}
+    for kind in ("unmasked", "masked"):
+        entries = [m[kind] for m in per_view if m[kind] is not None]
+        if not entries:
+            out[kind] = None
+            continue
+        infinite = any(e["psnr_infinite"] for e in entries)
+        out[kind] = {"psnr": None if infinite else float(np.mean([e["psnr"] for e in entries])),
+                     "psnr_infinite": infinite, "ssim": float(np.mean([e["ssim"] for e in entries]))}
+    return out
+
+
+def format_psnr(entry: dict | None) -> str:
+    if entry is None:
+        return "-"
+    return "inf" if entry["psnr_infinite"] else f"{entry['psnr']:.2f}"
+
+
+def crop_border(x: np.ndarray | None, c: int):
+    if x is None or c <= 0:
+        return x
+    if 2 * c >= min(x.shape[:2]):
+        raise RawtoolError(f"--crop {c}: leaves nothing of a {x.shape[1]}×{x.shape[0]} image")
+    return x[c:-c, c:-c]
+
+
+def write_panel(path: Path, title: str, tiles: dict, truth: np.ndarray, scores: dict, error_max: float,
+                error_of: str | None) -> None:
+    """noisy input | LDR baseline | RawNeRF | ground truth | error map, with PSNR/SSIM captions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = truth.shape[:2]
+    zoom = max(1.0, 240.0 / w)
+    dpi = 100
+    fig, axes = plt.subplots(1, 5, figsize=(5 * w * zoom / dpi, h * zoom / dpi + 0.75), dpi=dpi)
+    for ax, key in zip(axes[:3], METHODS):
+        if tiles.get(key) is None:
+            ax.imshow(np.full((h, w, 3), 0.5), vmin=0, vmax=1)
+            missing = "no LDR baseline\n(rawtool train --mode ldr)" if key == "ldr_baseline" else "not available"
+            ax.text(w / 2, h / 2, missing, ha="center", va="center", fontsize=7)
+            ax.set_title(LABELS[key], fontsize=8)
+        else:
+            ax.imshow(tiles[key], interpolation="nearest")
+            u = scores[key]["unmasked"]
+            ax.set_title(f"{LABELS[key]}\n{format_psnr(u)} dB, SSIM {u['ssim']:.3f}", fontsize=8)
+    axes[3].imshow(truth, interpolation="nearest")
+    axes[3].set_title("ground truth", fontsize=8)
+    if error_of is not None:
+        err = np.abs(tiles[error_of] - truth).mean(-1)
+        axes[4].imshow(err, cmap="inferno", vmin=0, vmax=error_max, interpolation="nearest")
+        axes[4].set_title(f"|{LABELS[error_of]} − truth| (0–{error_max:g})", fontsize=8)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(title, fontsize=9)
+    fig.subplots_adjust(left=0.005, right=0.995, bottom=0.01, top=1 - 0.62 / (h * zoom / dpi + 0.75), wspace=0.02)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
+
+
+def _truth_for(scene: Scene, views: PosedViews, name: str, opts: EvalOptions):
+    """(raw truth, alpha or None, where it came from) of a view."""
+    if name in opts.truth:
+        truth, alpha = read_truth(Path(opts.truth[name]))
+        return truth, alpha, str(opts.truth[name])
+    gt = ground_truth(scene, name)
+    if gt is not None:
+        return gt[..., :3], (gt[..., 3] if gt.shape[-1] > 3 else None), "synth"
+    return views.noisy(views.index(name)), None, "noisy held-out frame"
+
+
+def _models(scene: Scene, views: PosedViews, main) -> dict:
+    """method → training run: the main run (RawNeRF, or the LDR baseline when trained in
+    LDR mode) and `train_ldr` when present."""
+    runs = {("rawnerf" if main.mode == "raw" else "ldr_baseline"): main}
+    if "ldr_baseline" not in runs and scene.read_manifest("train_ldr") is not None:
+        runs["ldr_baseline"] = trained_run(scene, views, "train_ldr")
+    return runs
+
+
+def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
+    """Evaluate the trained model(s) on held-out views; returns the manifest."""
+    from rawtool.progress import progress as progress_bar
+
+    views, main = load_trained(scene)
+    names = list(opts.views) or [views.names[i] for i in main.test]
+    if not names:
+        raise RawtoolError(f"{scene.stage_dir('train') / MANIFEST}: the run held out no views; name some with --view")
+    for n in list(names) + list(opts.truth) + list(opts.mask):
+        views.index(n)
+    runs = _models(scene, views, main)
+    models = {k: r.load_model(opts.device).eval() for k, r in runs.items()}
+    config = {**asdict(opts), "truth": {k: str(v) for k, v in opts.truth.items()},
+              "mask": {k: str(v) for k, v in opts.mask.items()}}
+    with StageWriter(scene, "eval", config) as wr:
+        wr.record_inputs([scene.stage_dir(s) / MANIFEST for s in ("train", "train_ldr", "synth")
+                          if (scene.stage_dir(s) / MANIFEST).is_file()])
+        wr.record_inputs([Path(p) for p in list(opts.truth.values()) + list(opts.mask.values())
+                          if Path(p).resolve().is_relative_to(scene.root.resolve())])
+        per_view, sources = {}, {}
+        for name in progress_bar(names, "eval", "view", progress):
+            i = views.index(name)
+            truth, alpha, source = _truth_for(scene, views, name, opts)
+            if truth.shape[:2] != views.noisy(i).shape[:2]:
+                raise RawtoolError(f"{source}: {truth.shape[1]}×{truth.shape[0]} truth for a "
+                                   f"{views.cameras.width}×{views.cameras.height} view {name}")
+            mask = None
+            if name in opts.mask:
+                mask = read_image(opts.mask[name])[..., 0] > 0
+            elif alpha is not None:
+                mask = alpha > 0.5
+            pattern = views.pattern if truth.ndim == 2 or views.noisy(i).ndim == 2 else None
+            raw_to_rgb = np.asarray(views.frames[i]["raw_to_rgb"], np.float32)
+            white = truth_white(truth, raw_to_rgb, pattern, opts.percentile)
+            truth_srgb = raw_to_display(truth, raw_to_rgb, white, pattern)
+            ratio, shutter = views.exposure(i)
+            tiles = {"noisy_input": raw_to_display(align_raw(views.noisy(i), truth, pattern), raw_to_rgb, white,
+                                                   pattern)}
+            for key, model in models.items():
+                r, s = (ratio, shutter) if runs[key].mode == "raw" else (None, None)
+                pred = render_image(model, views.cameras, i, r, s, chunk=opts.chunk)["rgb"]
+                tiles[key] = (raw_to_display(align_raw(pred, truth, pattern), raw_to_rgb, white, pattern)
+                              if runs[key].mode == "raw" else align_srgb(pred, truth_srgb))
+            c = opts.crop
+            cropped_truth, cropped_mask = crop_border(truth_srgb, c), crop_border(mask, c)
+            scores = {k: metrics(crop_border(t, c), cropped_truth, cropped_mask) for k, t in tiles.items()}
+            per_view[name] = {"truth": source, "mask": None if mask is None else
+                              ("--mask" if name in opts.mask else "truth alpha"), "exposure_white": white,
+                              "metrics": scores}
+            sources[name] = source
+            error_of = "rawnerf" if "rawnerf" in tiles else next(k for k in METHODS if k in tiles and k != "noisy_input")
+            write_panel(wr.path("panel", view=name), f"{scene.root.name} / {name}  (truth: {source}, crop {c} px)",
+                        tiles, truth_srgb, scores, opts.error_max, error_of)
+        means = {k: mean_metrics([v["metrics"][k] for v in per_view.values()])
+                 for k in METHODS if all(k in v["metrics"] for v in per_view.values())}
+        write_json_atomic(wr.path("json"), {
+            "crop": opts.crop, "percentile": opts.percentile,
+            "alignment": "eqs. 29-30: raw outputs per RGGB plane (mosaic truth) or per channel (camera-RGB "
+                         "truth), then §4.3 postprocessing at the truth's exposure; LDR per sRGB plane",
+            "infinite_psnr": "psnr is null and psnr_infinite true where the aligned image equals the truth exactly",
+            "views": per_view, "mean": means})
+        kinds = sorted(set(sources.values()))
+        wr.decide("ground_truth", kinds, "user-named clean frames (--truth)" if kinds and all(
+            k not in ("synth", "noisy held-out frame") for k in kinds) else
+            "clean synthetic views (synth)" if kinds == ["synth"] else
+            f"per view: {', '.join(f'{n}: {s}' for n, s in sources.items())}")
+        wr.decide("ldr_baseline", "ldr_baseline" in runs,
+                  f"from {runs['ldr_baseline'].stage}/" if "ldr_baseline" in runs
+                  else f"no {scene.stage_dir('train_ldr')}; run `rawtool train {scene.root} --mode ldr` for one")
+        wr.decide("masked_metrics", any(v["mask"] for v in per_view.values()),
+                  "foreground masks from --mask or the truth's alpha" if any(v["mask"] for v in per_view.values())
+                  else "no foreground mask given (--mask VIEW=PNG or an alpha channel): unmasked only")
+        for k, m in means.items():
+            u = m["unmasked"]
+            wr.figures[f"{k}_psnr"] = u["psnr"] if not u["psnr_infinite"] else "inf"
+            wr.figures[f"{k}_ssim"] = round(u["ssim"], 4)
+        wr.figures["views"] = len(names)
+        return wr.commit()

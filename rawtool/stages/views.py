@@ -1,0 +1,167 @@
+"""The views of a posed scene, and of a trained one: cameras, the train/test split, exposures,
+noisy frames, ground truth and the display exposure. Shared by `train`, `render`, `eval` and
+`defocus` (not a stage itself: it reads upstream artifacts only through `Scene`).
+
+Conventions: views are those of `poses/cameras.json` that match an ingested frame, in that
+order; `cameras` are `nerf.rays.Cameras` at the ingested frames' size; indices below index
+that list. Noisy frames are the ingested, normalised Bayer mosaics (H×W, or H×W×3 for linear
+DNGs) at their own exposure; `ratio` is t_i / t_max (1 for the longest shutter).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nerf.rays import Cameras, colmap_camera, make_cameras
+from rawtool.errors import RawtoolError
+from rawtool.io.images import read_exr
+from rawtool.raw.tonemap import exposure_white, linear_rgb
+from rawtool.scene import Scene
+
+CAMERA_PARAMS = {"SIMPLE_PINHOLE": ["fx", "cx", "cy"], "PINHOLE": ["fx", "fy", "cx", "cy"],
+                 "SIMPLE_RADIAL": ["fx", "cx", "cy", "k1"], "RADIAL": ["fx", "cx", "cy", "k1", "k2"],
+                 "OPENCV": ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]}
+
+
+def split(names: list[str], every: int, named: list[str]) -> tuple[list[int], list[int]]:
+    """(train, test) indices: the named views, else every `every`-th view (0, 8, 16, …)."""
+    test = [i for i, n in enumerate(names) if n in set(named)] if named else list(range(0, len(names), every))
+    unknown = set(named) - set(names)
+    if unknown:
+        raise RawtoolError(f"--holdout: no registered view named {sorted(unknown)[0]!r}")
+    train = [i for i in range(len(names)) if i not in set(test)]
+    if not train:
+        raise RawtoolError("every view is held out; hold out fewer (--holdout-every, --holdout)")
+    return train, test
+
+
+def posed_cameras(poses: dict, views: list[dict], width: int, height: int) -> Cameras:
+    """The cameras of `views` (entries of poses/cameras.json) at `width`×`height` pixels."""
+    cam = poses["camera"]
+    intr, dist = colmap_camera(cam["model"], [cam[p] for p in CAMERA_PARAMS[cam["model"]]])
+    # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
+    sx, sy = width / cam["width"], height / cam["height"]
+    intr = [intr[0] * sx, intr[1] * sy, intr[2] * sx, intr[3] * sy]
+    c2w = np.stack([np.asarray(v["c2w"]) for v in views])
+    return make_cameras(c2w, np.tile(intr, (len(views), 1)), width, height, np.tile(dist, (len(views), 1)))
+
+
+def ground_truth(scene: Scene, name: str) -> np.ndarray | None:
+    """The clean camera-RGB view `name` of a synthetic scene (H×W×3), or None."""
+    path = scene.artifact("synth", "linear", view=name)
+    return read_exr(path)[0] if path.is_file() else None
+
+
+@dataclass
+class PosedViews:
+    """The posed, ingested views of a scene (see the module's conventions)."""
+
+    names: list
+    frames: list  # ingest records, one per view
+    cameras: Cameras
+    bayer: np.ndarray  # all ingested frames (memory-mapped); `noisy(i)` picks a view's
+    saturated: np.ndarray  # their saturation masks (memory-mapped)
+    pattern: tuple | None  # CFA pattern, None for linear DNGs
+    raw_to_rgb: np.ndarray  # camera RGB → linear sRGB of the first view
+    multi_exposure: bool
+    layout: str  # "forward" | "360"
+    near: float
+    far: float
+
+    @property
+    def ratio(self) -> torch.Tensor:
+        return torch.tensor([f["exposure_ratio"] for f in self.frames])
+
+    @property
+    def shutter(self) -> torch.Tensor:
+        return torch.tensor([f["shutter_index"] for f in self.frames])
+
+    def index(self, name: str) -> int:
+        if name not in self.names:
+            raise RawtoolError(f"no posed view named {name!r}; views are {', '.join(self.names[:5])}…")
+        return self.names.index(name)
+
+    def noisy(self, i: int) -> np.ndarray:
+        """The ingested frame of view i (normalised, at its own exposure)."""
+        return np.array(self.bayer[self.frames[i]["index"]], dtype=np.float32)
+
+    def exposure(self, i: int) -> tuple[float | None, int | None]:
+        """(ratio, shutter) to render view i at its own exposure (None, None: one exposure)."""
+        if not self.multi_exposure:
+            return None, None
+        return float(self.frames[i]["exposure_ratio"]), int(self.frames[i]["shutter_index"])
+
+    def display_white(self, i: int, p: float = 97.0) -> float:
+        """The display exposure of renders at the reference exposure: the p-th percentile of
+        view i's colour-corrected linear image scaled to the reference exposure (the official
+        code's choice, its training image 0)."""
+        rgb = linear_rgb(self.noisy(i), self.pattern, np.asarray(self.frames[i]["raw_to_rgb"]))
+        return exposure_white(rgb / float(self.frames[i]["exposure_ratio"]), p)
+
+
+def load_views(scene: Scene) -> PosedViews:
+    """The posed views of an ingested, posed and bounded scene."""
+    bayer, saturated, frames, ingest_m = scene.load_ingest()
+    scene.require("poses")
+    scene.require("bounds")
+    poses = json.loads(scene.artifact("poses", "cameras").read_text())
+    bounds = json.loads(scene.artifact("bounds", "bounds").read_text())
+    by_name = {f["name"]: f for f in frames}
+    views = [v for v in poses["views"] if v["name"] in by_name]
+    if len(views) < 2:
+        raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: fewer than 2 posed views match "
+                           f"the ingested frames; rerun `rawtool poses {scene.root}`")
+    names = [v["name"] for v in views]
+    records = [by_name[n] for n in names]
+    h, w = bayer.shape[1:3]
+    linear = bayer.ndim == 4
+    return PosedViews(
+        names=names, frames=records, cameras=posed_cameras(poses, views, w, h), bayer=bayer,
+        saturated=saturated,
+        pattern=None if linear else tuple(map(tuple, records[0]["metadata"]["cfa_pattern"])),
+        raw_to_rgb=np.asarray(records[0]["raw_to_rgb"], dtype=np.float32),
+        multi_exposure=bool(ingest_m["decisions"]["exposure_scaling"]["value"]),
+        layout=bounds["normalisation"]["layout"], near=bounds["scene"]["near"], far=bounds["scene"]["far"],
+    )
+
+
+@dataclass
+class TrainedRun:
+    """A finished training run (`train` or `train_ldr`) of the scene's views."""
+
+    stage: str
+    manifest: dict
+    checkpoint: Path
+    mode: str  # "raw" | "ldr"
+    train: list  # view indices
+    test: list
+
+    def load_model(self, device: str = "cpu"):
+        from nerf.trainer import load_model
+
+        return load_model(self.checkpoint, device)
+
+
+def trained_run(scene: Scene, views: PosedViews, stage: str = "train") -> TrainedRun:
+    """The run of `stage`: its manifest, checkpoint and split (a one-line error when missing)."""
+    m = scene.require(stage)
+    checkpoint = scene.artifact(stage, "checkpoint")
+    if not checkpoint.is_file():
+        raise RawtoolError(f"{checkpoint}: missing; rerun `rawtool train {scene.root}`")
+    held = m["decisions"]["holdout"]["value"]
+    test = [views.names.index(n) for n in held if n in views.names]
+    train = [i for i in range(len(views.names)) if i not in set(test)]
+    return TrainedRun(stage, m, checkpoint, m["config"].get("mode", "raw"), train, test)
+
+
+def load_trained(scene: Scene, stage: str = "train") -> tuple[PosedViews, TrainedRun]:
+    """The posed views and the training run: `train` is required first, so that a scene
+    without one is told to train."""
+    scene.require(stage)
+    views = load_views(scene)
+    return views, trained_run(scene, views, stage)

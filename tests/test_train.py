@@ -1,0 +1,71 @@
+"""`rawtool train` and `rawtool report` end to end on a small synthetic scene (real COLMAP, real training)."""
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import make_scene
+from rawtool.scene import Scene
+from rawtool.stages import bounds, ingest, poses, report, train
+
+RAWTOOL = str(Path(sys.executable).with_name("rawtool"))
+
+
+@pytest.fixture(scope="module")
+def posed(tmp_path_factory):
+    """12 views of the demo scene at 160×120: synth → ingest → poses → bounds."""
+    scene = make_scene(tmp_path_factory.mktemp("train") / "s", views=12, width=160, height=120)
+    ingest.run(scene, progress=False)
+    poses.run(scene, progress=False)
+    bounds.run(scene)
+    return scene
+
+
+def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
+    """30 s of training on 10 noisy 160×120 views with COLMAP's poses; held-out views 0 and 8
+    (view 0 extrapolates: it is the end of the camera path). Measured: 10.4 dB after the first
+    40 steps, 19-20 dB after 30 s on a quiet machine (the demo preset's 24 views at 240×180
+    pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
+    opts = train.TrainOptions(steps=100000, time_budget=30.0, eval_every_s=10.0)
+    m = train.run(posed, opts, progress=False)
+    f, d = m["figures"], m["decisions"]
+    assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
+    assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False
+    assert d["holdout"]["value"] == ["view_000", "view_008"] and d["heldout_reference"]["value"].startswith("clean")
+    assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] > 20
+    assert f["heldout_psnr"] > 16.0
+    with open(posed.artifact("train", "metrics")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert {"step", "wall_s", "loss", "train_psnr", "heldout_psnr"} <= set(rows[0])
+    assert float(rows[-1]["wall_s"]) <= 30.0 * 1.2 and any(r["heldout_psnr"] for r in rows)
+    held = [float(r["heldout_psnr"]) for r in rows if r["heldout_psnr"]]
+    assert held[-1] > held[0] + 4  # it learns: the first evaluation is at 10 s
+    assert posed.artifact("train", "checkpoint").is_file()
+    png, text = report.run(posed)
+    assert Path(png).stat().st_size > 5000 and "held-out dB" in text
+
+
+def test_interrupted_training_resumes(posed, tmp_path):
+    args = [RAWTOOL, "train", str(posed.root), "--steps", "400", "--time-budget", "0", "--seed", "3", "-q",
+            "--eval-every", "1000", "--checkpoint-every", "3"]
+    p = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+    partial = posed.root / ".train.partial" / "checkpoint.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline and not partial.exists() and p.poll() is None:
+        time.sleep(0.5)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "resume" in err
+    assert partial.exists()
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((posed.stage_dir("train") / "manifest.json").read_text())
+    assert m["decisions"]["resumed"]["value"] is True and m["figures"]["steps"] == 400
+    assert not (posed.root / ".train.partial").exists()
