@@ -24,20 +24,21 @@ import os
 import resource
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from nerf.losses import training_mask
-from nerf.metrics import affine_align, psnr
 from nerf.rays import make_cameras, ndc_space_for, pixel_centres, pixel_rays
-from nerf.trainer import TrainConfig, TrainData, train
+from nerf.trainer import TrainConfig, TrainData, field_size, sized, train
 from rawtool.io.images import read_exr, write_png
+from rawtool.raw.align import align_raw, aligned_srgb_psnr, in_display_range, raw_to_display, truth_white
 from rawtool.raw.cfa import demosaic_bilinear, parse_cfa
-from rawtool.raw.tonemap import tonemap
 from rawtool.scene import Scene
 from rawtool.stages import ingest, synth
+from rawtool.stages.train import signal_to_noise
 
 
 def load_average() -> str:
@@ -83,14 +84,13 @@ class Benchmark:
         self.truth = [torch.from_numpy(read_exr(root / "synth" / "gt" / "linear" / f"view_{i:03d}.exr")[0])
                       for i in self.test]
         self.noisy = bayer[self.test]
-        self.to_rgb = torch.tensor(gt["raw_to_rgb"], dtype=torch.float32)
+        self.to_rgb = np.asarray(gt["raw_to_rgb"], dtype=np.float32)
         self.miscalibration = [v["miscalibration"] for v in views]
+        self.noise_profile = frames[0]["metadata"].get("noise_profile")
 
     def srgb_psnr(self, raw_rgb, truth) -> float:
         """Affine-align camera RGB to the truth (eqs. 29-30), tonemap both alike, sRGB PSNR."""
-        aligned = affine_align(raw_rgb, truth)
-        reference, white = tonemap(truth @ self.to_rgb.T)
-        return psnr(tonemap(aligned @ self.to_rgb.T, exposure=white)[0], reference)
+        return aligned_srgb_psnr(np.asarray(raw_rgb, np.float32), np.asarray(truth, np.float32), self.to_rgb)
 
     def render(self, model, j: int) -> dict:
         pixels = torch.arange(self.height * self.width) + j * self.height * self.width
@@ -105,14 +105,18 @@ class Benchmark:
     def contact_sheet(self, model, path: Path) -> None:
         """Held-out view 0: aligned render | truth above, depth (u) | opacity below, as a PNG."""
         out = self.render(model, 0)
-        reference, white = tonemap(self.truth[0] @ self.to_rgb.T)
-        render = tonemap(affine_align(out["rgb"], self.truth[0]) @ self.to_rgb.T, exposure=white)[0]
-        grey = lambda x: x.expand(-1, -1, 3)  # noqa: E731
-        sheet = torch.cat([torch.cat([render, reference], 1), torch.cat([grey(out["depth"]), grey(out["opacity"])], 1)])
-        write_png(path, (sheet.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8))
+        truth = self.truth[0].numpy()
+        white = truth_white(truth, self.to_rgb)
+        reference = raw_to_display(truth, self.to_rgb, white)
+        fit = in_display_range(truth, self.to_rgb, white)
+        render = raw_to_display(align_raw(out["rgb"].numpy(), truth, fit=fit), self.to_rgb, white)
+        grey = lambda x: np.repeat(x.numpy(), 3, -1)  # noqa: E731
+        sheet = np.concatenate([np.concatenate([render, reference], 1),
+                                np.concatenate([grey(out["depth"]), grey(out["opacity"])], 1)])
+        write_png(path, (np.clip(sheet, 0, 1) * 255 + 0.5).astype(np.uint8))
 
     def noisy_psnr(self) -> float:
-        return float(np.mean([self.srgb_psnr(demosaic_bilinear(n, self.pattern), t)
+        return float(np.mean([self.srgb_psnr(demosaic_bilinear(n, self.pattern).numpy(), t)
                               for n, t in zip(self.noisy, self.truth)]))
 
 
@@ -172,8 +176,10 @@ def main():
         print(f"scene {root}: {len(bench.train)} training views, {len(bench.test)} held out "
               f"({bench.width}×{bench.height}); noisy input: {bench.noisy_psnr():.2f} dB")
         overrides = {k: ast.literal_eval(v) for k, v in (s.split("=", 1) for s in args.set)}
-        cfg = TrainConfig(**{"time_budget": args.budget, "steps": 10**9, "eval_every_s": args.eval_every,
-                             **overrides})
+        cfg = TrainConfig(time_budget=args.budget, steps=10**9, eval_every_s=args.eval_every)
+        snr = signal_to_noise(bench.data.targets, bench.noise_profile)
+        cfg = replace(sized(cfg, *field_size(bench.space, bench.width, bench.height, snr)), **overrides)
+        print(f"SNR {snr:.1f}: colour grid {cfg.resolution}, density ratio {cfg.field_options['density_ratio']}")
         t0 = time.perf_counter()
         result = train(bench.data, bench.space, cfg, args.out or Path(tmp) / "train", evaluate=bench.heldout_psnr,
                        progress=lambda row: row["heldout_psnr"] and print(

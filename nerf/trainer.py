@@ -33,7 +33,6 @@ from nerf import losses
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
-from nerf.metrics import mse_to_psnr
 from nerf.model import RadianceModel
 from nerf.rays import Cameras, pixel_centres, pixel_rays, space_from_dict
 from nerf.sampling import OccupancyGrid
@@ -57,7 +56,7 @@ class TrainConfig:
     epsilon: float = losses.EPSILON
     power: float = losses.POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"
-    regulariser_weight: float = 1e-2
+    regulariser_weight: float = 0.1
     regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
     lr_density: float = 0.1
     lr_grid: float = 0.1
@@ -111,6 +110,11 @@ class TrainResult:
     checkpoint: Path
 
 
+def mse_to_psnr(mse: float) -> float:
+    """10 log10(1 / mse) (peak 1); inf for a perfect match."""
+    return math.inf if mse <= 0 else -10 * math.log10(mse)
+
+
 def progress_fraction(cfg: TrainConfig, step: int, seconds: float) -> float:
     p = step / cfg.steps
     if cfg.time_budget:
@@ -134,19 +138,38 @@ def resolution_at(cfg: TrainConfig, step: int) -> tuple:
     return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
 
 
-def resolution_for(space, width: int, height: int, longest: int = 256, depth: int = 64) -> tuple:
-    """The field resolution a space needs: in NDC, x and y follow the reference image's
-    pixels (its longest side capped at `longest`) and z has `depth` vertices in disparity; a
-    contracted 360° cube gets `longest`/2 per axis."""
+# Below this signal-to-noise ratio the colour grid coarsens (see `field_size`).
+LOW_SNR = 12.0
+
+
+def field_size(space, width: int, height: int, snr: float | None = None, longest: int = 256):
+    """(colour resolution, density_ratio) for a space, an image size and the data's SNR.
+
+    In NDC, x and y follow the reference image's pixels (its longest side capped at
+    `longest`): colour at that resolution with 64 vertices in disparity, density at half of
+    it. Noisy data (SNR = mean signal / its noise σ below LOW_SNR) gets a colour grid coarser
+    in x and y by SNR / LOW_SNR (at most 4×) and 16 in disparity, density at (x/2, y/2, 64):
+    a colour vertex must average enough pixels, or it fits their noise. Dark preset (SNR 3.2,
+    benchmarks/nerf_speed.py): colour (256, 192, 64) 12.9 dB after 180 s (gains 7-18 % off);
+    (128, 96, 16) 20.6 dB after 60 s but 17.4 dB after 180 s as it fits the noise; (64, 48,
+    16) 21.5 dB after 120 s and still rising, gains within 2.9 %.
+    A contracted 360° cube gets `longest`/2 per axis."""
     if space.to_dict()["kind"] != "ndc":
-        return (longest // 2,) * 3
+        return (longest // 2,) * 3, 0.5
     scale = min(1.0, longest / max(width, height))
-    return max(2, round(width * scale)), max(2, round(height * scale)), depth
+    x, y = max(2, round(width * scale)), max(2, round(height * scale))
+    if snr is None or snr >= LOW_SNR:
+        return (x, y, 64), 0.5
+    k = max(0.25, snr / LOW_SNR)
+    colour = (max(2, round(x * k)), max(2, round(y * k)), 16)
+    return colour, (0.5 * x / colour[0], 0.5 * y / colour[1], 4.0)
 
 
-def sized(cfg: TrainConfig, resolution) -> TrainConfig:
-    """`cfg` with the final `resolution` and an initial one at half of it (coarse-to-fine)."""
-    return replace(cfg, resolution=tuple(resolution), initial_resolution=tuple(max(2, r // 2) for r in resolution))
+def sized(cfg: TrainConfig, resolution, density_ratio=0.5) -> TrainConfig:
+    """`cfg` with the final colour `resolution`, an initial one at half of it (coarse-to-fine)
+    and the density grid at `density_ratio` × the colour's."""
+    return replace(cfg, resolution=tuple(resolution), initial_resolution=tuple(max(2, r // 2) for r in resolution),
+                   field_options={**cfg.field_options, "density_ratio": density_ratio})
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:

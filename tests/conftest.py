@@ -77,7 +77,7 @@ def train_small(scene: Scene, steps: int = 120, mode: str = "raw", seed: int = 0
     from rawtool.stages import train
     from test_nerf_trainer import SMALL
 
-    def small_config(opts, space=None, width=None, height=None):
+    def small_config(opts, *sizing):  # sizing: space, width, height, snr (unused: SMALL is tiny)
         return replace(SMALL, steps=opts.steps, batch_rays=opts.batch_rays, growth=(steps // 3,), seed=opts.seed,
                        mode=opts.mode, time_budget=None)
 

@@ -29,8 +29,8 @@ def posed(tmp_path_factory):
 
 def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     """30 s of training on 10 noisy 160×120 views with COLMAP's poses; held-out views 0 and 8
-    (view 0 extrapolates: it is the end of the camera path). Measured: 10.4 dB after the first
-    40 steps, 19-20 dB after 30 s on a quiet machine (the demo preset's 24 views at 240×180
+    (view 0 extrapolates: it is the end of the camera path). Measured on a quiet machine:
+    19.3 dB after 10 s, 22.6 dB after 30 s (the demo preset's 24 views at 240×180
     pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
     opts = train.TrainOptions(steps=100000, time_budget=30.0, eval_every_s=10.0)
     m = train.run(posed, opts, progress=False)
@@ -39,13 +39,13 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False
     assert d["holdout"]["value"] == ["view_000", "view_008"] and d["heldout_reference"]["value"].startswith("clean")
     assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] > 20
-    assert f["heldout_psnr"] > 16.0
+    assert f["heldout_psnr"] > 19.0
     with open(posed.artifact("train", "metrics")) as fh:
         rows = list(csv.DictReader(fh))
     assert {"step", "wall_s", "loss", "train_psnr", "heldout_psnr"} <= set(rows[0])
     assert float(rows[-1]["wall_s"]) <= 30.0 * 1.2 and any(r["heldout_psnr"] for r in rows)
     held = [float(r["heldout_psnr"]) for r in rows if r["heldout_psnr"]]
-    assert held[-1] > held[0] + 4  # it learns: the first evaluation is at 10 s
+    assert held[-1] > held[0]  # still learning after the first evaluation at 10 s
     assert posed.artifact("train", "checkpoint").is_file()
     png, text = report.run(posed)
     assert Path(png).stat().st_size > 5000 and "held-out dB" in text

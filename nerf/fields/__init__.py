@@ -5,7 +5,7 @@ grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(poi
 σ (N,), `colour(points, dirs)` linear colour (N, 3); they are separate calls so that colour
 is evaluated only where a sample's compositing weight matters (TensoRF's trick).
 `resolution` (X, Y, Z) is the colour encoder's; the density encoder runs at
-`density_ratio` × that. `grow(resolution)` resamples both (coarse-to-fine);
+`density_ratio` × that (a number, or one per axis). `grow(resolution)` resamples both (coarse-to-fine);
 `parameter_groups()` splits the 'density' and colour 'grid' tables from 'net' weights (each
 with its own learning rate).
 
@@ -21,9 +21,21 @@ thread while the other core was busy with other jobs, load average ~2; forward +
 | hash grid (16 levels, 2^19)        | 1489 ms         | 1359 ms                              |
 | `grid_sample` VM, 48 ch., 6 lookups| —               | 3600 ms (131k points, two threads)   |
 
-Density is needed at every sample and colour only at the few with weight > 1e-4, so the
-default is a dense density grid at half resolution (one channel: 8 values per sample) with
-VM colour features at full resolution (texture detail at pixel scale for 3·16 features).
+Density is needed at every sample and colour only at the few with weight > 1e-4; what decides
+is error against training time, measured with `benchmarks/nerf_speed.py` (demo preset, 21
+noisy 240×180 views, true poses, 2 threads, held-out affine-aligned sRGB PSNR):
+
+| colour encoder                         | steps/s | after 60 s | after 90 s |
+|----------------------------------------|---------|------------|------------|
+| VM (256, 192, 128), 16 components      | ~4      | 21.0 dB    | 21.5 dB    |
+| dense grid (256, 192, 64), 3 channels  | ~9      | 22.1 dB    | —          |
+
+(both on the scene before synth had a lens PSF, where even the clean demosaic scores 21.7 dB;
+with the PSF the dense grid reaches 28.8 dB after 60 s and 30.3 dB after 180 s with COLMAP's
+poses.) The VM's backward pass is a 16-channel scatter of 12 lookups per sample, the dense
+grid's a 3-channel scatter of 8; the VM generalises no better in 3 minutes. So the default is
+a dense density grid at half resolution (one channel) and a dense RGB grid at full
+resolution, coloured through a 3×3 linear head and exp (view-independent, `sh_degree` 0).
 """
 
 import torch
@@ -36,8 +48,10 @@ from nerf.fields.tensorf import VMFeatures
 ENCODERS = {"grid": GridFeatures, "vm": VMFeatures, "hash": HashFeatures}
 
 
-def scaled(resolution, ratio: float) -> tuple:
-    return tuple(max(2, int(round(r * ratio))) for r in resolution)
+def scaled(resolution, ratio) -> tuple:
+    """`resolution` × `ratio` (a number, or one per axis), at least 2 per axis."""
+    ratios = ratio if isinstance(ratio, (tuple, list)) else (ratio,) * len(resolution)
+    return tuple(max(2, int(round(r * q))) for r, q in zip(resolution, ratios))
 
 
 def make_encoder(name: str, resolution, components: int, generator=None, **options):
@@ -48,7 +62,7 @@ def make_encoder(name: str, resolution, components: int, generator=None, **optio
 
 class Field(torch.nn.Module):
     def __init__(self, resolution=(256, 192, 128), density: str = "grid", colour: str = "vm",
-                 density_components: int = 1, colour_components: int = 16, density_ratio: float = 0.5,
+                 density_components: int = 1, colour_components: int = 16, density_ratio=0.5,
                  sh_degree: int = 0, colour_activation: str = "exp", density_shift: float = -4.0,
                  density_scale: float = 100.0, density_options=None, colour_options=None, generator=None):
         super().__init__()

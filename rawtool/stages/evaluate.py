@@ -33,7 +33,7 @@ from nerf.views import render_image
 from rawtool.errors import RawtoolError
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, read_image
-from rawtool.raw.align import align_raw, align_srgb, psnr, raw_to_display, ssim, truth_white
+from rawtool.raw.align import align_raw, align_srgb, in_display_range, psnr, raw_to_display, ssim, truth_white
 from rawtool.raw.levels import normalise
 from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, write_json_atomic
 from rawtool.stages.views import PosedViews, ground_truth, load_trained, trained_run
@@ -206,13 +206,14 @@ def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
             raw_to_rgb = np.asarray(views.frames[i]["raw_to_rgb"], np.float32)
             white = truth_white(truth, raw_to_rgb, pattern, opts.percentile)
             truth_srgb = raw_to_display(truth, raw_to_rgb, white, pattern)
+            fit = in_display_range(truth, raw_to_rgb, white, pattern)
             ratio, shutter = views.exposure(i)
-            tiles = {"noisy_input": raw_to_display(align_raw(views.noisy(i), truth, pattern), raw_to_rgb, white,
+            tiles = {"noisy_input": raw_to_display(align_raw(views.noisy(i), truth, pattern, fit), raw_to_rgb, white,
                                                    pattern)}
             for key, model in models.items():
                 r, s = (ratio, shutter) if runs[key].mode == "raw" else (None, None)
                 pred = render_image(model, views.cameras, i, r, s, chunk=opts.chunk)["rgb"]
-                tiles[key] = (raw_to_display(align_raw(pred, truth, pattern), raw_to_rgb, white, pattern)
+                tiles[key] = (raw_to_display(align_raw(pred, truth, pattern, fit), raw_to_rgb, white, pattern)
                               if runs[key].mode == "raw" else align_srgb(pred, truth_srgb))
             c = opts.crop
             cropped_truth, cropped_mask = crop_border(truth_srgb, c), crop_border(mask, c)
@@ -240,6 +241,9 @@ def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
         wr.decide("ldr_baseline", "ldr_baseline" in runs,
                   f"from {runs['ldr_baseline'].stage}/" if "ldr_baseline" in runs
                   else f"no {scene.stage_dir('train_ldr')}; run `rawtool train {scene.root} --mode ldr` for one")
+        wr.decide("alignment_fit", "display range",
+                  "eqs. 29-30 fitted over the pixels whose truth the display exposure does not clip, so that "
+                  "a few HDR highlights do not set the gain of the whole image")
         wr.decide("masked_metrics", any(v["mask"] for v in per_view.values()),
                   "foreground masks from --mask or the truth's alpha" if any(v["mask"] for v in per_view.values())
                   else "no foreground mask given (--mask VIEW=PNG or an alpha channel): unmasked only")

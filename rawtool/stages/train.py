@@ -11,6 +11,7 @@ ground truth when the scene has one (synthetic scenes), else against the noisy h
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field, fields
 
@@ -41,7 +42,7 @@ class TrainOptions:
     seed: int = 0
     mode: str = "raw"
     regulariser: str = "weight_variance"
-    regulariser_weight: float = 1e-2
+    regulariser_weight: float = 0.1
     regulariser_anneal: float = 0.0
     batch_rays: int = 2048
     eval_every_s: float = 30.0
@@ -51,11 +52,22 @@ class TrainOptions:
     border: int = 4
     eval_views: int = 3
 
-    def train_config(self, space, width: int, height: int) -> trainer.TrainConfig:
-        """The trainer's configuration: these options, the field sized for the space and image."""
+    def train_config(self, space, width: int, height: int, snr: float | None = None) -> trainer.TrainConfig:
+        """The trainer's configuration: these options, the field sized for the space, the
+        image and the data's signal-to-noise ratio."""
         known = {f.name for f in fields(trainer.TrainConfig)}
         cfg = trainer.TrainConfig(**{k: getattr(self, k) for k in TRAIN_OPTIONS if k in known})
-        return trainer.sized(cfg, trainer.resolution_for(space, width, height))
+        return trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
+
+
+def signal_to_noise(frames: torch.Tensor, noise_profile) -> float | None:
+    """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the DNG NoiseProfile (first
+    channel's pair); None without one."""
+    if not noise_profile:
+        return None
+    shot, read = float(noise_profile[0]), float(noise_profile[1])
+    mean = max(float(frames.float().mean()), 0.0)
+    return mean / max(math.sqrt(shot * mean + read), 1e-12)
 
 
 def stage_name(mode: str) -> str:
@@ -125,7 +137,8 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
                 scores.append(aligned_srgb_psnr(pred, reference(i), raw_to_rgb))
         return float(np.mean(scores))
 
-    train_config = opts.train_config(space, w, h)
+    snr = signal_to_noise(stack[train_idx], frame[0]["metadata"].get("noise_profile"))
+    train_config = opts.train_config(space, w, h, snr)
     config = {**asdict(opts), "train_config": asdict(train_config)}
     upstream = [scene.stage_dir(s) / "manifest.json" for s in ("ingest", "poses", "bounds")]
     run_key = json.dumps({"config": config, "inputs": [fingerprint(p)["sha256"] for p in upstream]}, sort_keys=True)
@@ -141,6 +154,12 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
                   f"{int(sat.sum())} saturated pixels left out of the loss" if use_saturation
                   else "no saturated pixels: no mask needed")
         wr.decide("space", layout, f"{bounds_m['decisions']['normalisation']['why']}")
+        coarse = snr is not None and snr < trainer.LOW_SNR
+        wr.decide("field_resolution", {"colour": list(train_config.resolution),
+                                       "density_ratio": train_config.field_options.get("density_ratio")},
+                  "no NoiseProfile: colour at the image's resolution" if snr is None else
+                  f"SNR {snr:.1f} < {trainer.LOW_SNR:g}: a coarser colour grid that averages the noise" if coarse
+                  else f"SNR {snr:.1f}: colour at the image's resolution")
         wr.decide("holdout", [names[i] for i in test_idx],
                   "named views" if opts.holdout else f"every {opts.holdout_every}th view")
         wr.decide("heldout_reference", against, f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {against}")
