@@ -12,7 +12,7 @@ TORCH  ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 SCENES ?= $(ROOT)/scenes
 DEMO   := $(SCENES)/demo
-TRAIN_BUDGET ?= 150
+TRAIN_BUDGET ?= 170
 
 .PHONY: setup demo test bench clean-demo
 
