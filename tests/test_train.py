@@ -33,7 +33,7 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     19.3 dB after 10 s, 22.6 dB after 30 s (the demo preset's 24 views at 240×180
     pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
     opts = train.TrainOptions(steps=100000, time_budget=30.0, eval_every_s=10.0)
-    m = train.run(posed, opts, progress=False)
+    m = train.run(posed, opts, progress=True)  # the bar is fed every row (hidden off a TTY)
     f, d = m["figures"], m["decisions"]
     assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
     assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False

@@ -197,8 +197,9 @@ class _Bar:
     def update(self, row: dict) -> None:
         self.bar.n = int(row["step"])
         psnr = row.get("heldout_psnr")
-        self.bar.set_postfix(loss=f"{row['loss']:.3g}", train_psnr=f"{row['train_psnr']:.1f}",
-                             heldout=f"{psnr:.1f}" if psnr not in (None, "") else "-", refresh=False)
+        # The trainer's metrics rows hold formatted strings (the CSV's cells).
+        self.bar.set_postfix(loss=f"{float(row['loss']):.3g}", train_psnr=f"{float(row['train_psnr']):.1f}",
+                             heldout=f"{float(psnr):.1f}" if psnr not in (None, "") else "-", refresh=False)
         self.bar.refresh()
 
     def close(self) -> None:
