@@ -246,9 +246,12 @@ def bounds(scene, percentiles, near, far, tighten, max_error, min_track_length, 
 @click.option("--checkpoint-every", "checkpoint_every_s", type=float, default=30.0, show_default=True,
               help="Training seconds between checkpoints (an interrupted run resumes from the last).")
 @click.option("--batch-rays", type=int, default=2048, show_default=True, help="Rays per training step.")
+@click.option("--epsilon", type=float, default=1e-3, show_default=True,
+              help="ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 suits very dark data.")
+@click.option("--power", type=float, default=1.0, show_default=True, help="p of that weight (eq. 18).")
 @quiet_opt
 def train(scene, steps, time_budget, device, seed, mode, regulariser, regulariser_weight, regulariser_anneal,
-          holdout_every, holdout, eval_every_s, checkpoint_every_s, batch_rays, quiet):
+          holdout_every, holdout, eval_every_s, checkpoint_every_s, batch_rays, epsilon, power, quiet):
     """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in
     SCENE/train/ (SCENE/train_ldr/ with --mode ldr)."""
     from rawtool.stages import train as stage
@@ -262,7 +265,8 @@ def train(scene, steps, time_budget, device, seed, mode, regulariser, regularise
                               regulariser=regulariser, regulariser_weight=regulariser_weight,
                               regulariser_anneal=regulariser_anneal, holdout_every=holdout_every,
                               holdout=list(holdout), eval_every_s=eval_every_s,
-                              checkpoint_every_s=checkpoint_every_s, batch_rays=batch_rays)
+                              checkpoint_every_s=checkpoint_every_s, batch_rays=batch_rays, epsilon=epsilon,
+                              power=power)
     summarise(stage.run(Scene(scene), opts, progress=not quiet))
 
 

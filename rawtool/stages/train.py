@@ -29,7 +29,7 @@ from rawtool.scene import Scene, StageWriter, fingerprint
 from rawtool.stages.views import ground_truth, load_views, split
 
 TRAIN_OPTIONS = ("steps", "time_budget", "device", "seed", "mode", "regulariser", "regulariser_weight",
-                 "regulariser_anneal", "batch_rays", "eval_every_s", "checkpoint_every_s")
+                 "regulariser_anneal", "batch_rays", "eval_every_s", "checkpoint_every_s", "epsilon", "power")
 
 
 @dataclass
@@ -44,6 +44,8 @@ class TrainOptions:
     regulariser: str = "weight_variance"
     regulariser_weight: float = 0.1
     regulariser_anneal: float = 0.0
+    epsilon: float = 1e-3
+    power: float = 1.0
     batch_rays: int = 2048
     eval_every_s: float = 30.0
     checkpoint_every_s: float = 30.0
