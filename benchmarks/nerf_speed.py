@@ -19,6 +19,7 @@ the script prints `uptime`'s load average with the figures.
 
 import argparse
 import ast
+import csv
 import json
 import os
 import resource
@@ -189,6 +190,11 @@ def main():
         print(f"trained {result.step} steps in {result.wall_s:.1f} s of training "
               f"({time.perf_counter() - t0:.1f} s with evaluations), {result.skipped_steps} skipped; "
               f"held-out {result.heldout_psnr:.2f} dB; {load_average()}")
+        with open(result.checkpoint.with_name("metrics.csv"), newline="") as f:
+            per_ray = np.mean([float(r["samples_per_ray"]) for r in csv.DictReader(f)])
+        rays_per_s = result.step * cfg.batch_rays / result.wall_s
+        print(f"throughput: {rays_per_s:.0f} rays/s, {rays_per_s * per_ray:.0f} samples/s "
+              f"({per_ray:.1f} samples of nonzero weight per ray, mean over the run)")
         if result.model.exposure is not None:
             print("learned exposure gains per shutter:", result.model.exposure.gains().detach().numpy().round(4).tolist(),
                   "true:", sorted({tuple(m) for m in bench.miscalibration}))
