@@ -123,3 +123,32 @@ def test_noise_matches_the_recorded_noise_profile(tmp_path):
         assert sel.sum() > 500
         expected = np.mean(shot * x[sel] + read)
         assert np.var(resid[sel]) == pytest.approx(expected, rel=0.15)
+
+
+def test_interrupted_ingest_resumes_after_the_last_frame_written(tmp_path, monkeypatch):
+    """Ctrl-C at frame 3 of 6 keeps frames 0-2; the rerun reads only frames 3-5 and its
+    artifacts equal those of an uninterrupted ingest."""
+    scene = make_scene(tmp_path / "s", views=6, width=48, height=32, shutters=[1 / 30, 1 / 120])
+    ingest.run(scene, progress=False)
+    straight = np.load(scene.artifact("ingest", "bayer"))
+    frames = json.loads(scene.artifact("ingest", "frames").read_text())["frames"]
+    read = []
+    original = ingest.normalised_frame
+
+    def interrupted(path, meta, bin2x2):
+        if len(read) == 3:
+            raise KeyboardInterrupt
+        read.append(path.stem)
+        return original(path, meta, bin2x2)
+
+    monkeypatch.setattr(ingest, "normalised_frame", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ingest.run(scene, progress=False)
+    assert (scene.root / ".ingest.partial").is_dir()
+    read.clear()
+    monkeypatch.setattr(ingest, "normalised_frame", lambda p, m, b: (read.append(p.stem), original(p, m, b))[1])
+    m = ingest.run(scene, progress=False)
+    assert read == ["view_003", "view_004", "view_005"] and m["decisions"]["resumed"]["value"] == 3
+    np.testing.assert_array_equal(np.load(scene.artifact("ingest", "bayer")), straight)
+    assert json.loads(scene.artifact("ingest", "frames").read_text())["frames"] == frames
+    assert not (scene.root / ".ingest.partial").exists() and not any(scene.stage_dir("ingest").glob("*.done.json"))

@@ -4,10 +4,14 @@ Streams one frame at a time into memory-mappable `.npy` arrays (N×H×W for CFA 
 for linear DNGs), so 100 frames of 12 MP need the memory of one. Records per frame the
 levels, CFA pattern, colour transforms and exposure, and for the scene the decisions later
 stages follow: whether exposure scaling is needed (more than one shutter speed), whether a
-Bayer mask applies (CFA data) and any binning.
+Bayer mask applies (CFA data) and any binning. An interrupted ingest (Ctrl-C, a kill) keeps
+its temp folder; rerun on the same files and options, it continues after the last frame it
+wrote.
 """
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 
@@ -21,6 +25,7 @@ from rawtool.raw.levels import normalise, saturated
 from rawtool.scene import Scene, StageWriter, write_json_atomic
 
 SHUTTER_TOLERANCE = 0.01  # shutter times within 1 % are one speed
+DONE = "frames.done.json"  # in the temp folder: the records of the frames already written
 
 
 def shutter_groups(times: list[float]) -> list[float]:
@@ -71,17 +76,25 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
     shape = (len(files), h, w, 3) if linear else (len(files), h, w)
     config = {"bin2x2": bin2x2, "exposure_time_override": exposure_time}
 
-    with StageWriter(scene, "ingest", config) as wr:
-        wr.record_inputs(files + [s for s in map(scene.sidecar, files) if s is not None])
-        frames = []
-        with NpyStackWriter(wr.path("bayer"), shape, np.float32) as bayer, \
-                NpyStackWriter(wr.path("saturated"), shape, bool) as sat:
-            for i, (f, m, t) in enumerate(progress_bar(list(zip(files, metas, times)), "ingest", "frame", progress)):
+    inputs = files + [s for s in map(scene.sidecar, files) if s is not None]
+    run_key = json.dumps({"config": config, "inputs": [[str(p), p.stat().st_size, p.stat().st_mtime_ns]
+                                                       for p in inputs]})
+    with StageWriter(scene, "ingest", config, resume_key=run_key) as wr:
+        wr.record_inputs(inputs)
+        done_path = wr.dir() / DONE
+        frames = json.loads(done_path.read_text()) if wr.resumed and done_path.is_file() else []
+        if frames:
+            wr.decide("resumed", len(frames), f"frames 1-{len(frames)} kept from an interrupted run")
+        for m in metas:
+            for warning in m.warnings:
+                wr.warn(warning)
+        todo = list(zip(files, metas, times))[len(frames):]
+        with NpyStackWriter(wr.path("bayer"), shape, np.float32, resume=bool(frames)) as bayer, \
+                NpyStackWriter(wr.path("saturated"), shape, bool, resume=bool(frames)) as sat:
+            for i, (f, m, t) in enumerate(progress_bar(todo, "ingest", "frame", progress), start=len(frames)):
                 z, s = normalised_frame(f, m, bin2x2)
                 bayer.write(i, z)
                 sat.write(i, s)
-                for warning in m.warnings:
-                    wr.warn(warning)
                 frames.append({
                     "index": i,
                     "name": f.stem,
@@ -96,6 +109,8 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
                     "mean": float(z.mean()),
                     "metadata": m.to_json(),
                 })
+                write_json_atomic(done_path, frames)  # frame i is on disk: an interrupted run resumes after it
+        done_path.unlink()
         write_json_atomic(wr.path("frames"), {"frames": frames})
 
         if len(distinct) == 1:
