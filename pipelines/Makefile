@@ -12,9 +12,10 @@ TORCH  ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 SCENES ?= $(ROOT)/scenes
 DEMO   := $(SCENES)/demo
+DARK   := $(SCENES)/dark
 TRAIN_BUDGET ?= 170
 
-.PHONY: setup demo test bench clean-demo
+.PHONY: setup demo dark test bench clean-demo
 
 $(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
 	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
@@ -39,6 +40,21 @@ demo: setup
 	$(RAWTOOL) defocus $(DEMO) --planes 24 --aperture 0.6
 	$(RAWTOOL) status $(DEMO)
 	$(PY) $(ROOT)/pipelines/summary.py $(DEMO)
+
+## The paper's low-light comparison on the dark preset (ISO 3200, two shutter speeds, emitters,
+## a fast-shutter miscalibration): RawNeRF and the LDR-NeRF baseline trained alike, then
+## `eval`'s panels (noisy input | LDR | RawNeRF | truth) and the error-against-time reports.
+dark: setup
+	$(RAWTOOL) synth $(DARK) --preset dark --force
+	$(RAWTOOL) ingest $(DARK)
+	$(RAWTOOL) poses $(DARK)
+	$(RAWTOOL) bounds $(DARK)
+	$(RAWTOOL) train $(DARK) --time-budget $(TRAIN_BUDGET) --epsilon 1e-2
+	$(RAWTOOL) train $(DARK) --time-budget $(TRAIN_BUDGET) --mode ldr
+	$(RAWTOOL) eval $(DARK)
+	$(RAWTOOL) report $(DARK)
+	$(RAWTOOL) report $(DARK) --mode ldr
+	$(RAWTOOL) status $(DARK)
 
 ## The test suite (CI runs exactly this).
 test: setup
