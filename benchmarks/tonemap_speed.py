@@ -2,15 +2,21 @@
 
 Both start from decoded raw values in memory and produce a 16-bit sRGB image with linear
 (bilinear) demosaicing, camera white balance and no auto-brightening; LibRaw through
-`rawpy.postprocess`. Prints per-run medians and the ratio, measured in the same process.
+`rawpy.postprocess`. Prints per-run medians and the ratio, measured in the same process,
+one process per thread count (compiled kernels keep the thread count they were built for).
+rawtool runs with its compiled kernels, as for a batch of frames; its first call is reported
+apart: it includes the one-off TorchInductor compilation (once per process; C++ builds are
+cached on disk across processes). The eager path (a single file) is timed too.
 
-    python benchmarks/tonemap_speed.py [--runs 5] [--threads 2]
+    python benchmarks/tonemap_speed.py [--runs 5] [--threads 1,2]
 """
 
 import rawtool  # noqa: F401  (first: it sets OpenMP's wait policy before torch loads)
 
 import argparse
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -21,26 +27,35 @@ import torch
 
 from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
+from rawtool.raw.kernels import compiled_kernels
 from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
 from rawtool.raw.colour import neutral_for_d65
 
 
-def median_time(fn, runs):
-    times = []
+def median_times(fns, runs):
+    """Median seconds per call of each function, their runs interleaved (fair under drifting load)."""
+    times = [[] for _ in fns]
     for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for fn, ts in zip(fns, times):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+    return [statistics.median(ts) for ts in times]
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", default="1,2", help="comma-separated thread counts, one process each")
     args = ap.parse_args()
+    counts = [int(t) for t in args.threads.split(",")]
+    if len(counts) > 1:
+        for t in counts:
+            subprocess.run([sys.executable, __file__, "--runs", str(args.runs), "--threads", str(t)], check=True)
+        return
+    args.threads = counts[0]
     torch.set_num_threads(args.threads)
     h, w = 3024, 4032
     rng = np.random.default_rng(0)
@@ -66,13 +81,22 @@ def main():
             return raw.postprocess(demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR, no_auto_bright=True,
                                    output_bps=16, use_camera_wb=True, gamma=(2.4, 12.92), user_flip=0)
 
-        ours(), libraw()  # warm-up
-        t_ours = median_time(ours, args.runs)
-        t_libraw = median_time(libraw, args.runs)
+        with compiled_kernels():  # as `rawtool tonemap SCENE` runs a batch of frames
+            t0 = time.perf_counter()
+            fast = ours()
+            t_first = time.perf_counter() - t0
+            libraw()  # warm-up
+            t_ours, t_libraw = median_times([ours, libraw], args.runs)
+        eager_runs = max(1, args.runs // 2)
+        (t_eager,) = median_times([ours], eager_runs)  # as for a single file: no compilation
+        code_diff = int(np.abs(fast.astype(np.int32) - ours().astype(np.int32)).max())
     print(f"12 MP ({w}×{h}) Bayer frame → 16-bit sRGB, {args.threads} threads, median of {args.runs} runs")
-    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s")
+    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s   compiled kernels; the first call, which compiles "
+          f"them (once per process), took {t_first:.1f} s")
     print(f"  LibRaw postprocess:       {t_libraw:.3f} s")
     print(f"  ratio LibRaw / rawtool:   {t_libraw / t_ours:.2f}×")
+    print(f"  rawtool eager (no compilation, as for a single file): {t_eager:.3f} s, median of {eager_runs}; "
+          f"largest difference from the compiled image: {code_diff} code value(s)")
 
 
 if __name__ == "__main__":

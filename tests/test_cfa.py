@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from rawtool.raw import cfa
 from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
                              mosaic, parse_cfa)
+from rawtool.raw.kernels import compiled_kernels
 from rawtool.raw.levels import normalise
 
 
@@ -31,9 +33,16 @@ def reference_demosaic(x, pattern):
     return out
 
 
+@pytest.fixture(params=["compiled", "eager"])
+def kernels(request):
+    """Run a test through the compiled kernels and through the eager path."""
+    with compiled_kernels(request.param == "compiled"):
+        yield request.param
+
+
 @pytest.mark.parametrize("name", sorted(CFA_PATTERNS))
-@pytest.mark.parametrize("shape", [(6, 8), (7, 9), (2, 2), (5, 4)])
-def test_demosaic_matches_neighbour_averages(name, shape):
+@pytest.mark.parametrize("shape", [(6, 8), (7, 9), (2, 2), (5, 4), (3, 2), (37, 70)])
+def test_demosaic_matches_neighbour_averages(name, shape, kernels):
     rng = np.random.default_rng(1)
     x = rng.normal(size=shape).astype(np.float32)
     pattern = parse_cfa(name)
@@ -41,7 +50,22 @@ def test_demosaic_matches_neighbour_averages(name, shape):
     np.testing.assert_allclose(got, reference_demosaic(x, pattern), rtol=1e-5, atol=1e-6)
 
 
-def test_demosaic_fused_matrix_equals_matrix_after():
+def test_compiled_demosaic_equals_eager_with_levels_and_matrix():
+    rng = np.random.default_rng(5)
+    dn = rng.integers(0, 4096, (33, 50)).astype(np.uint16)
+    black = np.array([[500.0, 510.0], [520.0, 530.0]])
+    m = rng.normal(size=(3, 3))
+    for name in CFA_PATTERNS:
+        with compiled_kernels():
+            fast = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095))
+        assert cfa._demosaic_padded_kernel.compiled is not None and not cfa._demosaic_padded_kernel.failed
+        slow = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095)).numpy()
+        fast = fast.numpy()
+        scale = np.abs(m).sum(1) * np.abs(slow).max()  # float32 rounding of the matrix product
+        assert np.all(np.abs(fast - slow) <= 1e-6 * scale)
+
+
+def test_demosaic_fused_matrix_equals_matrix_after(kernels):
     rng = np.random.default_rng(2)
     x = rng.random((10, 12)).astype(np.float32)
     m = rng.normal(size=(3, 3))
@@ -50,7 +74,7 @@ def test_demosaic_fused_matrix_equals_matrix_after():
     np.testing.assert_allclose(fused, plain @ m.T, rtol=1e-5, atol=1e-5)
 
 
-def test_fused_levels_equal_normalising_first():
+def test_fused_levels_equal_normalising_first(kernels):
     rng = np.random.default_rng(4)
     dn = rng.integers(0, 4096, (9, 12)).astype(np.uint16)
     black = np.array([[500.0, 510.0], [520.0, 530.0]])

@@ -6,6 +6,8 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+from rawtool.raw import tonemap as tonemap_module
+from rawtool.raw.kernels import compiled_kernels
 from rawtool.raw.tonemap import exposure_white, log_curve, percentile, reinhard, srgb_encode, tonemap
 
 
@@ -83,14 +85,31 @@ def test_tonemap_curves_are_finite_on_extremes():
         assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
 
 
-def test_quantized_output_rounds_to_nearest_in_every_chunk():
+@pytest.mark.parametrize("compiled", [True, False])
+def test_quantized_output_rounds_to_nearest_in_every_chunk(compiled):
     rng = np.random.default_rng(3)
     rgb = torch.from_numpy((rng.random((37, 5, 3)) * 1.2 - 0.1).astype(np.float32))
     ref = colour.cctf_encoding(np.clip(rgb.numpy().astype(np.float64), 0, 1), "sRGB")
     for bits in (8, 16):
-        q, _ = tonemap(rgb, exposure=1.0, bits=bits, chunk_rows=4)
+        with compiled_kernels(compiled):
+            q, _ = tonemap(rgb, exposure=1.0, bits=bits, chunk_rows=4)
         top = (1 << bits) - 1
         assert q.dtype == (np.uint8 if bits == 8 else np.uint16) and q.flags.c_contiguous
         assert np.abs(q.astype(np.float64) - ref * top).max() <= 0.5 + 1e-2  # float32 ulp at 65535
     q, _ = tonemap(torch.tensor([[[0.2140] * 3, [0.2158] * 3, [1.0] * 3]]), exposure=1.0, bits=8)
     assert q[0, :, 0].tolist() == [127, 128, 255]  # 255·srgb: 127.49, 127.98, 255
+
+
+def test_compiled_codes_within_one_of_eager_on_every_code():
+    # Every 16-bit code's boundary region: values just below, at and above each rounding threshold.
+    y = (np.arange(1, 65536) - 0.5) / 65535
+    z = colour.cctf_decoding(y, "sRGB")
+    z = np.concatenate([z * (1 - 1e-6), z, z * (1 + 1e-6), [0.0, 1.0, 2.0]]).astype(np.float32)
+    rgb = torch.from_numpy(z.reshape(-1, 1, 3))
+    with compiled_kernels():
+        fast, _ = tonemap(rgb, exposure=1.0, bits=16)
+    assert tonemap_module._srgb_codes_kernel.compiled is not None and not tonemap_module._srgb_codes_kernel.failed
+    slow, _ = tonemap(rgb, exposure=1.0, bits=16)
+    assert np.abs(fast.astype(np.int64) - slow.astype(np.int64)).max() <= 1
+    exact = np.floor(colour.cctf_encoding(z.astype(np.float64).clip(0, 1), "sRGB") * 65535 + 0.5)
+    assert np.abs(fast.reshape(-1) - exact).max() <= 1

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from rawtool.raw.cfa import demosaic_bilinear
+from rawtool.raw.kernels import CompiledKernel, empty_hugepages
 from rawtool.raw.levels import normalise
 
 SRGB_LINEAR_LIMIT = 0.0031308
@@ -36,23 +37,27 @@ def memory_order(z: torch.Tensor) -> torch.Tensor:
 def percentile(z: torch.Tensor, p: float) -> float:
     """`numpy.percentile(z, p)` (linear interpolation between order statistics), exactly.
 
-    For large images, selection instead of a full partition: a strided sample gives a bound
-    `lo` just below the answer, one multi-threaded pass keeps the values at or above it, and
-    only those are partitioned. Falls back to numpy when the bound misses (never wrong).
+    For large images, selection instead of a full partition: a strided sample gives a bracket
+    [lo, hi] that holds the two order statistics needed; one pass counts the values below
+    `lo` and keeps those inside (0.6 % of them), and only those are partitioned. Falls back
+    to numpy when the bracket misses (never wrong, only slower).
     """
-    flat = memory_order(torch.as_tensor(z, dtype=torch.float32))
-    n = flat.numel()
+    flat = memory_order(torch.as_tensor(z, dtype=torch.float32)).numpy()
+    n = flat.size
     if n >= 1 << 22:
         rank = p / 100 * (n - 1)
         k = int(np.floor(rank))
-        lo = float(np.quantile(flat[:: n >> 18].numpy(), max(0.0, p / 100 - 0.003)))
-        upper = flat[flat >= lo].numpy()
-        below = n - upper.size
         k2 = min(k + 1, n - 1)
-        if below <= k and k2 - below < upper.size:
-            a, b = np.partition(upper, (k - below, k2 - below))[[k - below, k2 - below]]
+        sample = flat[:: n >> 18]
+        lo = float(np.quantile(sample, p / 100 - 0.003)) if p / 100 > 0.003 else -np.inf
+        hi = float(np.quantile(sample, p / 100 + 0.003)) if p / 100 < 0.997 else np.inf
+        at_least_lo = flat >= lo
+        below = n - np.count_nonzero(at_least_lo)
+        inside = flat[at_least_lo & (flat <= hi)]
+        if below <= k and k2 - below < inside.size:
+            a, b = np.partition(inside, (k - below, k2 - below))[[k - below, k2 - below]]
             return float(a + (rank - k) * (b - a))
-    return float(np.percentile(flat.numpy(), p))
+    return float(np.percentile(flat, p))
 
 
 def exposure_white(rgb: torch.Tensor, p: float = 97.0, exposure: float | None = None) -> float:
@@ -61,6 +66,23 @@ def exposure_white(rgb: torch.Tensor, p: float = 97.0, exposure: float | None = 
     if not np.isfinite(white) or white <= 0:
         raise ValueError(f"exposure white point {white} is not positive (an all-dark image?)")
     return white
+
+
+def _srgb_codes(z: torch.Tensor, gain: torch.Tensor, top: float) -> torch.Tensor:
+    """round(top · srgb(clip(gain · z, 0, 1))) as int32 (eq. 21), for one compiled pass.
+
+    The power is `exp2(log2(z) / 2.4)`: a quarter faster than `pow` compiled and, like it,
+    within 1e-6 relative of the exact curve, so a code differs from `srgb_encode`'s (and
+    from the exactly rounded one) at most by one (tested on every code's threshold).
+    int32, not uint16: inductor vectorises conversions to the one, not the other.
+    """
+    d = (z * gain).clamp(0, 1)
+    power = torch.exp2(torch.log2(d.clamp_min(SRGB_LINEAR_LIMIT)) * (1 / 2.4))
+    d = power.mul(1.055).sub(0.055) + (d - SRGB_LINEAR_LIMIT).clamp_max(0) * 12.92
+    return (d.clamp(0, 1) * top + 0.5).to(torch.int32)
+
+
+_srgb_codes_kernel = CompiledKernel(_srgb_codes)
 
 
 def reinhard(z: torch.Tensor, white: float | None = None) -> torch.Tensor:
@@ -102,7 +124,8 @@ def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = 
     image's largest value, found beforehand). `ev` scales by 2^ev. With `bits` (8 or 16)
     the result is quantised (round to nearest) into a contiguous H×W×3 numpy array of
     uint8/uint16; otherwise a float tensor in [0, 1]. Works in row chunks (few enough to start
-    few parallel regions, which stall on a busy machine; small enough to stay in cache).
+    few parallel regions, which stall on a busy machine; small enough to stay in cache); with
+    `srgb` and `bits`, inside `compiled_kernels`, each chunk is one compiled pass.
     """
     rgb = torch.as_tensor(rgb, dtype=torch.float32)
     if curve not in CURVES:
@@ -116,9 +139,16 @@ def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = 
     elif white is None and curve == "log":
         white = float(rgb.max()) * gain
     dtype = torch.float32 if bits is None else (torch.uint8 if bits == 8 else torch.uint16)
-    out = torch.empty(rgb.shape, dtype=dtype)
+    out = empty_hugepages(rgb.shape, dtype)
     top = None if bits is None else float((1 << bits) - 1)
+    fused = curve == "srgb" and top is not None and rgb.device.type == "cpu"
+    gain_t = torch.tensor(gain, dtype=torch.float32)
     for r0 in range(0, rgb.shape[0], chunk_rows):
+        codes = _srgb_codes_kernel(rgb[r0 : r0 + chunk_rows], gain_t, top) if fused else None
+        if codes is not None:  # one compiled pass per chunk, then narrow and interleave
+            for c in range(3):  # plane by plane: twice as fast as one permuted copy
+                out[r0 : r0 + chunk_rows, :, c].copy_(codes[..., c])
+            continue
         d = _display(rgb[r0 : r0 + chunk_rows] * gain, curve, white)
         if top is not None:
             d = d.mul_(top).add_(0.5)  # in [0.5, top + 0.5]: truncation in copy_ rounds
