@@ -61,7 +61,8 @@ class RadianceModel(torch.nn.Module):
         u_start, u_end, valid = self.fine_samples(rays, n, device)
         ray_id = torch.nonzero(valid)[:, 0]
         u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
-        frac = torch.rand(u0.shape, generator=generator, device=device) if randomized else 0.5
+        # Drawn on the generator's device (the trainer's is a CPU one), then moved: same stream on any device.
+        frac = torch.rand(u0.shape, generator=generator).to(device) if randomized else 0.5
         flat_rays = (rays[0][ray_id], rays[1][ray_id])
         points = self.space.points(flat_rays, u0 + frac * (u1 - u0))[:, 0]
         delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
@@ -97,13 +98,15 @@ class RadianceModel(torch.nn.Module):
 
     @torch.no_grad()
     def render_chunks(self, origins, dirs, ratio=None, shutter=None, chunk: int = 8192) -> dict:
-        """Render many rays without gradients, `chunk` at a time: dict of rgb (B, 3),
-        opacity (B,), depth (B,) in u."""
+        """Render many rays without gradients, `chunk` at a time (moved to the model's
+        device): dict of rgb (B, 3), opacity (B,), depth (B,) in u, on that device."""
         parts = []
+        device = self.occupancy.density.device
+        move = (lambda x: None if x is None else x.to(device))  # noqa: E731
         for i in range(0, len(origins), chunk):
             sl = slice(i, i + chunk)
-            out = self.render_rays(origins[sl], dirs[sl], None if ratio is None else ratio[sl],
-                                   None if shutter is None else shutter[sl])
+            out = self.render_rays(move(origins[sl]), move(dirs[sl]), move(None if ratio is None else ratio[sl]),
+                                   move(None if shutter is None else shutter[sl]))
             parts.append((out.rgb, out.opacity, out.depth))
         rgb, opacity, depth = (torch.cat(p) for p in zip(*parts))
         return {"rgb": rgb, "opacity": opacity, "depth": depth}

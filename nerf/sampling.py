@@ -23,7 +23,7 @@ def stratified(n_rays: int, n_samples: int, randomized: bool = True, generator=N
     u_start = edges[:-1].expand(n_rays, n_samples)
     u_end = edges[1:].expand(n_rays, n_samples)
     if randomized:
-        frac = torch.rand(n_rays, n_samples, generator=generator, device=device)
+        frac = torch.rand(n_rays, n_samples, generator=generator).to(device)
     else:
         frac = torch.full((n_rays, n_samples), 0.5, device=device)
     return u_start, u_end, u_start + frac * (u_end - u_start)
@@ -57,7 +57,7 @@ class OccupancyGrid(torch.nn.Module):
         """One uniformly random point inside each cell, (X·Y·Z, 3)."""
         axes = [torch.arange(r, device=self.density.device, dtype=torch.float32) for r in self.resolution]
         grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        jitter = torch.rand(grid.shape, generator=generator, device=grid.device)
+        jitter = torch.rand(grid.shape, generator=generator).to(grid.device)  # a CPU generator, any device
         return (grid + jitter) / torch.tensor(self.resolution, device=grid.device) * 2 - 1
 
     @torch.no_grad()
