@@ -31,6 +31,15 @@ scene_arg = click.argument("scene", type=click.Path(file_okay=False, path_type=P
 quiet_opt = click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 
 
+def print_result(manifest: dict, as_json: bool, where: str) -> None:
+    """A stage's manifest as JSON (`--json`), or its summary and where its outputs are."""
+    if as_json:
+        click.echo(json.dumps(manifest, indent=2))
+        return
+    summarise(manifest)
+    click.echo(where)
+
+
 def summarise(manifest: dict) -> None:
     """Print a stage's decisions and key figures."""
     click.echo(f"{manifest['stage']}: done in {manifest['timings'].get('total_s', 0):.1f} s")
@@ -333,11 +342,7 @@ def render(scene, paths, views, frames, size, downscale, exposure, ev, fps, half
                                size=tuple(size) if size else None, downscale=downscale, exposure=exposure, ev=ev,
                                fps=fps, half=half, chunk=chunk, device=device)
     manifest = stage.run(Scene(scene), opts, progress=not quiet)
-    if as_json:
-        click.echo(json.dumps(manifest, indent=2))
-        return
-    summarise(manifest)
-    click.echo(f"  outputs in {Path(scene) / 'render'}/")
+    print_result(manifest, as_json, f"  outputs in {Path(scene) / 'render'}/")
 
 
 @main.command(name="eval")
@@ -363,11 +368,8 @@ def evaluate(scene, views, truth, mask, crop, percentile, error_max, chunk, devi
     opts = stage.EvalOptions(views=list(views), truth=_view_files(truth, "--truth"), mask=_view_files(mask, "--mask"),
                              crop=crop, percentile=percentile, error_max=error_max, chunk=chunk, device=device)
     manifest = stage.run(Scene(scene), opts, progress=not quiet)
-    if as_json:
-        click.echo(json.dumps(manifest, indent=2))
-        return
-    summarise(manifest)
-    click.echo(f"  panels in {Path(scene) / 'eval' / 'panels'}/, metrics in {Path(scene) / 'eval' / 'eval.json'}")
+    out = Path(scene) / "eval"
+    print_result(manifest, as_json, f"  panels in {out / 'panels'}/, metrics in {out / 'eval.json'}")
 
 
 @main.command()
@@ -402,11 +404,7 @@ def defocus(scene, planes, samples_per_plane, focus_plane, focus_depth, aperture
                                 size=tuple(size) if size else None, downscale=downscale, exposure=exposure, ev=ev,
                                 fps=fps, device=device)
     manifest = stage.run(Scene(scene), opts, progress=not quiet)
-    if as_json:
-        click.echo(json.dumps(manifest, indent=2))
-        return
-    summarise(manifest)
-    click.echo(f"  image: {Path(scene) / 'defocus' / 'defocus.png'}")
+    print_result(manifest, as_json, f"  image: {Path(scene) / 'defocus' / 'defocus.png'}")
 
 
 def _check_device(device: str) -> None:
