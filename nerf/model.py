@@ -45,11 +45,7 @@ class RadianceModel(torch.nn.Module):
     def fine_samples(self, rays, n_rays: int, device):
         """Fine intervals (B, K) inside the occupied coarse intervals, and their validity."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
-        if self.occupancy.all_occupied:  # nothing to skip yet: keep every interval inside the cube
-            keep = (self.space.points(rays, u_mid).abs() <= 1).all(-1)
-        else:
-            keep = self.occupancy.is_occupied(self.space.points(rays, u_mid))
-        order, valid = pack(keep)
+        order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
         return subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
 
     def render_rays(self, origins, dirs, ratio=None, shutter=None, randomized: bool = False,

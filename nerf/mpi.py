@@ -162,10 +162,7 @@ def model_fields(model):
     model's own renderer culls it (occupancy grid; nothing outside the field's cube)."""
 
     def density(points):
-        if model.occupancy.all_occupied:
-            keep = (points.abs() <= 1).all(-1)
-        else:
-            keep = model.occupancy.is_occupied(points)
+        keep = model.occupancy.is_occupied(points)
         sigma = torch.zeros(len(points))
         if keep.any():
             sigma[keep] = model.field.density(points[keep]).reshape(-1).float()

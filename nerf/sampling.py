@@ -72,12 +72,11 @@ class OccupancyGrid(torch.nn.Module):
         self.occupied = self.density > threshold
         return self.occupied.float().mean().item()
 
-    @property
-    def all_occupied(self) -> bool:
-        return bool(self.occupied.all())
-
     def is_occupied(self, points):
-        """(…,) bool: the point lies in an occupied cell of the cube."""
+        """(…,) bool: the point lies in an occupied cell of the cube (before the first
+        culling update every cell is, and only the cube test is made)."""
+        if bool(self.occupied.all()):
+            return (points.abs() <= 1).all(-1)
         index, inside = cell_index(points, self.resolution)
         return self.occupied.reshape(-1)[index] & inside
 

@@ -20,7 +20,7 @@ import torch
 from nerf.rays import Cameras, colmap_camera, make_cameras
 from rawtool.errors import RawtoolError
 from rawtool.io.images import read_exr
-from rawtool.raw.tonemap import exposure_white, linear_rgb
+from rawtool.raw.align import truth_white
 from rawtool.scene import Scene
 
 CAMERA_PARAMS = {"SIMPLE_PINHOLE": ["fx", "cx", "cy"], "PINHOLE": ["fx", "fy", "cx", "cy"],
@@ -100,8 +100,8 @@ class PosedViews:
         """The display exposure of renders at the reference exposure: the p-th percentile of
         view i's colour-corrected linear image scaled to the reference exposure (the official
         code's choice, its training image 0)."""
-        rgb = linear_rgb(self.noisy(i), self.pattern, np.asarray(self.frames[i]["raw_to_rgb"]))
-        return exposure_white(rgb / float(self.frames[i]["exposure_ratio"]), p)
+        reference = self.noisy(i) / np.float32(self.frames[i]["exposure_ratio"])
+        return truth_white(reference, np.asarray(self.frames[i]["raw_to_rgb"]), self.pattern, p)
 
 
 def load_views(scene: Scene) -> PosedViews:
