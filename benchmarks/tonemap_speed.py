@@ -3,10 +3,8 @@
 Both start from decoded raw values in memory and produce a 16-bit sRGB image with linear
 (bilinear) demosaicing, camera white balance and no auto-brightening; LibRaw through
 `rawpy.postprocess`. Prints per-run medians and the ratio, measured in the same process,
-one process per thread count (compiled kernels keep the thread count they were built for).
-rawtool runs with its compiled kernels, as for a batch of frames; its first call is reported
-apart: it includes the one-off TorchInductor compilation (once per process; C++ builds are
-cached on disk across processes). The eager path (a single file) is timed too.
+one process per thread count. rawtool runs its C kernels (built once per machine; the first
+call, which loads them, is reported apart); its torch path (no C compiler) is timed too.
 
     python benchmarks/tonemap_speed.py [--runs 5] [--threads 1,2]
 """
@@ -27,7 +25,7 @@ import torch
 
 from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
-from rawtool.raw.kernels import compiled_kernels
+from rawtool.raw.kernels import native_kernels
 from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
@@ -81,22 +79,22 @@ def main():
             return raw.postprocess(demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR, no_auto_bright=True,
                                    output_bps=16, use_camera_wb=True, gamma=(2.4, 12.92), user_flip=0)
 
-        with compiled_kernels():  # as `rawtool tonemap SCENE` runs a batch of frames
-            t0 = time.perf_counter()
-            fast = ours()
-            t_first = time.perf_counter() - t0
-            libraw()  # warm-up
-            t_ours, t_libraw = median_times([ours, libraw], args.runs)
-        eager_runs = max(1, args.runs // 2)
-        (t_eager,) = median_times([ours], eager_runs)  # as for a single file: no compilation
-        code_diff = int(np.abs(fast.astype(np.int32) - ours().astype(np.int32)).max())
+        t0 = time.perf_counter()
+        fast = ours()
+        t_first = time.perf_counter() - t0
+        libraw()  # warm-up
+        t_ours, t_libraw = median_times([ours, libraw], args.runs)
+        torch_runs = max(1, args.runs // 2)
+        with native_kernels(False):
+            (t_torch,) = median_times([ours], torch_runs)
+            code_diff = int(np.abs(fast.astype(np.int32) - ours().astype(np.int32)).max())
     print(f"12 MP ({w}×{h}) Bayer frame → 16-bit sRGB, {args.threads} threads, median of {args.runs} runs")
-    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s   compiled kernels; the first call, which compiles "
-          f"them (once per process), took {t_first:.1f} s")
+    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s   C kernels; the first call, which loads them, "
+          f"took {t_first:.3f} s")
     print(f"  LibRaw postprocess:       {t_libraw:.3f} s")
     print(f"  ratio LibRaw / rawtool:   {t_libraw / t_ours:.2f}×")
-    print(f"  rawtool eager (no compilation, as for a single file): {t_eager:.3f} s, median of {eager_runs}; "
-          f"largest difference from the compiled image: {code_diff} code value(s)")
+    print(f"  rawtool torch path (no C compiler): {t_torch:.3f} s, median of {torch_runs}; "
+          f"largest difference from the C kernels' image: {code_diff} code value(s)")
 
 
 if __name__ == "__main__":

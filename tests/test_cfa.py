@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from rawtool.raw import cfa
 from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
                              mosaic, parse_cfa)
-from rawtool.raw.kernels import compiled_kernels
+from rawtool.raw.kernels import library, native_kernels
 from rawtool.raw.levels import normalise
 
 
@@ -33,10 +32,11 @@ def reference_demosaic(x, pattern):
     return out
 
 
-@pytest.fixture(params=["compiled", "eager"])
+@pytest.fixture(params=["native", "torch"])
 def kernels(request):
-    """Run a test through the compiled kernels and through the eager path."""
-    with compiled_kernels(request.param == "compiled"):
+    """Run a test through the C kernel and through the torch path."""
+    with native_kernels(request.param == "native"):
+        assert (library() is not None) == (request.param == "native")  # CI has a C compiler
         yield request.param
 
 
@@ -50,17 +50,18 @@ def test_demosaic_matches_neighbour_averages(name, shape, kernels):
     np.testing.assert_allclose(got, reference_demosaic(x, pattern), rtol=1e-5, atol=1e-6)
 
 
-def test_compiled_demosaic_equals_eager_with_levels_and_matrix():
+@pytest.mark.parametrize("layout", ["contiguous", "cropped", "float64"])
+def test_native_demosaic_equals_torch_with_levels_and_matrix(layout):
     rng = np.random.default_rng(5)
-    dn = rng.integers(0, 4096, (33, 50)).astype(np.uint16)
+    dn = rng.integers(0, 4096, (35, 53)).astype(np.uint16)
+    # rawpy's raw_image_visible is a crop of the full sensor: rows are strided
+    dn = {"contiguous": dn[:33, :50].copy(), "cropped": dn[1:34, 2:52], "float64": dn[:33, :50].astype(np.float64)}[layout]
     black = np.array([[500.0, 510.0], [520.0, 530.0]])
     m = rng.normal(size=(3, 3))
     for name in CFA_PATTERNS:
-        with compiled_kernels():
-            fast = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095))
-        assert cfa._demosaic_padded_kernel.compiled is not None and not cfa._demosaic_padded_kernel.failed
-        slow = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095)).numpy()
-        fast = fast.numpy()
+        fast = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095)).numpy()
+        with native_kernels(False):
+            slow = demosaic_bilinear(dn, parse_cfa(name), m, (black, 4095)).numpy()
         scale = np.abs(m).sum(1) * np.abs(slow).max()  # float32 rounding of the matrix product
         assert np.all(np.abs(fast - slow) <= 1e-6 * scale)
 

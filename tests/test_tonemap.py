@@ -6,8 +6,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from rawtool.raw import tonemap as tonemap_module
-from rawtool.raw.kernels import compiled_kernels
+from rawtool.raw.kernels import native_kernels
 from rawtool.raw.tonemap import exposure_white, log_curve, percentile, reinhard, srgb_encode, tonemap
 
 
@@ -33,13 +32,19 @@ def test_percentile_is_numpy_exact(n, p, seed):
     assert percentile(torch.from_numpy(z), p) == pytest.approx(float(np.percentile(z, p)), rel=1e-6, abs=1e-6)
 
 
-def test_percentile_exact_on_a_large_structured_image():
+@pytest.mark.parametrize("native", [True, False])
+def test_percentile_exact_on_a_large_structured_image(native):
     # Striped content aliases with the strided sample; the result must still be exact.
     z = np.tile(np.arange(4096, dtype=np.float32) % 7, (1200, 1))
-    assert percentile(torch.from_numpy(z), 97) == pytest.approx(float(np.percentile(z, 97)))
-    z = np.random.default_rng(0).lognormal(size=(1100, 1000, 4)).astype(np.float32)
-    for p in (0, 3, 50, 97, 99.9, 100):
-        assert percentile(torch.from_numpy(z), p) == pytest.approx(float(np.percentile(z, p)), rel=1e-6)
+    with native_kernels(native):
+        assert percentile(torch.from_numpy(z), 97) == pytest.approx(float(np.percentile(z, 97)))
+        z = np.random.default_rng(0).lognormal(size=(1100, 1000, 4)).astype(np.float32)
+        for p in (0, 3, 50, 97, 99.9, 100):
+            assert percentile(torch.from_numpy(z), p) == pytest.approx(float(np.percentile(z, p)), rel=1e-6)
+        planar = torch.from_numpy(z).permute(2, 0, 1)  # any storage order: the same values
+        assert percentile(planar, 97) == pytest.approx(float(np.percentile(z, 97)), rel=1e-6)
+        z[7, 9, 1] = np.nan  # numpy's answer: NaN
+        assert np.isnan(percentile(torch.from_numpy(z), 97))
 
 
 def test_tonemap_srgb_is_steps_7_to_9():
@@ -85,13 +90,13 @@ def test_tonemap_curves_are_finite_on_extremes():
         assert torch.isfinite(out).all() and out.min() >= 0 and out.max() <= 1
 
 
-@pytest.mark.parametrize("compiled", [True, False])
-def test_quantized_output_rounds_to_nearest_in_every_chunk(compiled):
+@pytest.mark.parametrize("native", [True, False])
+def test_quantized_output_rounds_to_nearest_in_every_chunk(native):
     rng = np.random.default_rng(3)
     rgb = torch.from_numpy((rng.random((37, 5, 3)) * 1.2 - 0.1).astype(np.float32))
     ref = colour.cctf_encoding(np.clip(rgb.numpy().astype(np.float64), 0, 1), "sRGB")
     for bits in (8, 16):
-        with compiled_kernels(compiled):
+        with native_kernels(native):
             q, _ = tonemap(rgb, exposure=1.0, bits=bits, chunk_rows=4)
         top = (1 << bits) - 1
         assert q.dtype == (np.uint8 if bits == 8 else np.uint16) and q.flags.c_contiguous
@@ -100,16 +105,15 @@ def test_quantized_output_rounds_to_nearest_in_every_chunk(compiled):
     assert q[0, :, 0].tolist() == [127, 128, 255]  # 255·srgb: 127.49, 127.98, 255
 
 
-def test_compiled_codes_within_one_of_eager_on_every_code():
+def test_native_codes_within_one_of_torch_on_every_code():
     # Every 16-bit code's boundary region: values just below, at and above each rounding threshold.
     y = (np.arange(1, 65536) - 0.5) / 65535
     z = colour.cctf_decoding(y, "sRGB")
     z = np.concatenate([z * (1 - 1e-6), z, z * (1 + 1e-6), [0.0, 1.0, 2.0]]).astype(np.float32)
     rgb = torch.from_numpy(z.reshape(-1, 1, 3))
-    with compiled_kernels():
-        fast, _ = tonemap(rgb, exposure=1.0, bits=16)
-    assert tonemap_module._srgb_codes_kernel.compiled is not None and not tonemap_module._srgb_codes_kernel.failed
-    slow, _ = tonemap(rgb, exposure=1.0, bits=16)
+    fast, _ = tonemap(rgb, exposure=1.0, bits=16)
+    with native_kernels(False):
+        slow, _ = tonemap(rgb, exposure=1.0, bits=16)
     assert np.abs(fast.astype(np.int64) - slow.astype(np.int64)).max() <= 1
     exact = np.floor(colour.cctf_encoding(z.astype(np.float64).clip(0, 1), "sRGB") * 65535 + 0.5)
     assert np.abs(fast.reshape(-1) - exact).max() <= 1

@@ -7,9 +7,8 @@ channel indices (0 = R, 1 = G, 2 = B) giving the colour of pixel (y, x) as
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from rawtool.raw.kernels import CompiledKernel, empty_hugepages
+from rawtool.raw import kernels
 
 CFA_PATTERNS = {
     "RGGB": ((0, 1), (1, 2)),
@@ -55,78 +54,57 @@ def _neighbours(pattern, py: int, px: int, c: int) -> list[tuple[int, int]]:
     raise ValueError(f"pattern {cfa_name(pattern)} has no channel {c} near ({py}, {px})")
 
 
-# Bilinear estimators of a missing value, by the neighbours that measured its colour: in a 2×2
-# pattern these come as the vertical pair, the horizontal pair, both (a cross) or the diagonals.
-MEASURED, VERTICAL, HORIZONTAL, CROSS, DIAGONAL = range(5)
+def bilinear_weights(pattern, matrix=None) -> np.ndarray:
+    """The C kernel's table: for each border case and CFA position, the 3×9 matrix taking a
+    pixel's 3×3 neighbourhood (row-major) to `matrix` @ its bilinear camera RGB.
 
-
-def bilinear_estimators(pattern) -> tuple:
-    """For each channel c and CFA position (py, px), which estimator gives c there (see above)."""
-    pattern = np.asarray(pattern)
-    kinds = {frozenset([(-1, 0), (1, 0)]): VERTICAL, frozenset([(0, -1), (0, 1)]): HORIZONTAL,
-             frozenset([(-1, 0), (1, 0), (0, -1), (0, 1)]): CROSS,
-             frozenset([(-1, -1), (-1, 1), (1, -1), (1, 1)]): DIAGONAL}
-    return tuple(tuple(tuple(MEASURED if pattern[py, px] == c else kinds[frozenset(_neighbours(pattern, py, px, c))]
-                             for px in range(2)) for py in range(2)) for c in range(3))
-
-
-def _by_position(even_y, even_x, values):
-    """Per pixel, the entry of a 2×2 table (`values[py][px]`, tensors) for its CFA position."""
-    return torch.where(even_y, torch.where(even_x, values[0][0], values[0][1]),
-                       torch.where(even_x, values[1][0], values[1][1]))
-
-
-def _normalise_padded(x, black, scale, even_y, even_x):
-    """Eq. 22 per CFA position, `(x - black) * scale`, zero-padded by one pixel all round."""
-    z = (x.to(torch.float32) - _by_position(even_y, even_x, black)) * _by_position(even_y, even_x, scale)
-    return F.pad(z, (1, 1, 1, 1))
-
-
-def _demosaic_padded(planes, zp, even_y, even_x, count_y, count_x, matrix, estimators):
-    """Bilinear demosaic and `matrix` of a zero-padded mosaic `zp`, into the three H×W `planes`.
-
-    `count_y` (H×1) and `count_x` (1×W) are the numbers of in-bounds vertical and horizontal
-    neighbours (2 inside, 1 on the border): the border rule divides by in-bounds counts only.
+    Index [edge, py, px]: `edge` has bit 0 set on the first row, 1 the last, 2 the first
+    column, 3 the last; a channel's taps outside the image are dropped and the others
+    reweighted (the border rule of `demosaic_bilinear`).
     """
-    vertical = zp[:-2, 1:-1] + zp[2:, 1:-1]
-    horizontal = zp[1:-1, :-2] + zp[1:-1, 2:]
-    diagonal = (zp[:-2, :-2] + zp[:-2, 2:]) + (zp[2:, :-2] + zp[2:, 2:])
-    estimate = {MEASURED: zp[1:-1, 1:-1], VERTICAL: vertical / count_y.clamp_min(1),
-                HORIZONTAL: horizontal / count_x.clamp_min(1),
-                CROSS: (vertical + horizontal) / (count_y + count_x).clamp_min(1),
-                DIAGONAL: diagonal / (count_y * count_x).clamp_min(1)}
-    cam = [_by_position(even_y, even_x, [[estimate[k] for k in row] for row in kinds]) for kinds in estimators]
-    for i, plane in enumerate(planes):  # separate outputs: inductor writes them in place, in one loop
-        plane.copy_(matrix[i, 0] * cam[0] + matrix[i, 1] * cam[1] + matrix[i, 2] * cam[2])
-    return True
+    pattern = np.asarray(pattern)
+    m = np.eye(3) if matrix is None else np.asarray(matrix, dtype=np.float64)
+    table = np.zeros((16, 2, 2, 3, 9))
+    for edge in range(16):
+        outside = {(-1, None): edge & 1, (1, None): edge & 2, (None, -1): edge & 4, (None, 1): edge & 8}
+        for py in range(2):
+            for px in range(2):
+                taps = np.zeros((3, 9))
+                for c in range(3):
+                    offsets = [(0, 0)] if pattern[py, px] == c else _neighbours(pattern, py, px, c)
+                    inside = [(dy, dx) for dy, dx in offsets if not (outside.get((dy, None)) or outside.get((None, dx)))]
+                    for dy, dx in inside:
+                        taps[c, 3 * (dy + 1) + dx + 1] = 1 / len(inside)
+                table[edge, py, px] = m @ taps
+    return table.astype(np.float32)
 
 
-_normalise_padded_kernel = CompiledKernel(_normalise_padded)
-_demosaic_padded_kernel = CompiledKernel(_demosaic_padded)
-
-
-def _demosaic_compiled(x, pattern, matrix, levels):
-    """`demosaic_bilinear` by the two compiled kernels above; None where they are unavailable."""
-    h, w = x.shape
-    even_y = (torch.arange(h) % 2 == 0).view(h, 1)
-    even_x = (torch.arange(w) % 2 == 0).view(1, w)
-    if levels is None:
-        black, scale = torch.zeros(2, 2), torch.ones(2, 2)
-    else:
-        black64 = np.asarray(levels[0], dtype=np.float64).reshape(2, 2)
-        black = torch.tensor(black64, dtype=torch.float32)
-        scale = torch.tensor(1.0 / (float(levels[1]) - black64), dtype=torch.float32)
-    if not x.dtype.is_floating_point:  # compiled loads of uint16 do not vectorise; of int32 they do
-        x = empty_hugepages(x.shape, torch.int32).copy_(x)
-    zp = _normalise_padded_kernel(x, black, scale, even_y, even_x)
-    if zp is None:
+def _demosaic_native(x: torch.Tensor, pattern, matrix, levels):
+    """`demosaic_bilinear` by the C kernel (H×W×3, contiguous); None where it is unavailable."""
+    lib = kernels.library()
+    if lib is None:
         return None
-    counts = [(torch.arange(n) > 0).float() + (torch.arange(n) < n - 1).float() for n in (h, w)]
-    m = torch.eye(3) if matrix is None else torch.as_tensor(np.asarray(matrix), dtype=torch.float32)
-    out = empty_hugepages((3, h, w))
-    done = _demosaic_padded_kernel(tuple(out), zp, even_y, even_x, counts[0].view(h, 1), counts[1].view(1, w), m,
-                                  bilinear_estimators(pattern))
-    return None if done is None else out.permute(1, 2, 0)
+    x = x.numpy()
+    if x.dtype not in (np.uint16, np.float32):
+        x = x.astype(np.float32)
+    if x.strides[1] != x.itemsize or x.strides[0] % x.itemsize:
+        x = np.ascontiguousarray(x)
+    h, w = x.shape
+    black64 = np.zeros((2, 2)) if levels is None else np.asarray(levels[0], dtype=np.float64).reshape(2, 2)
+    black = black64.astype(np.float32)
+    scale = (np.ones((2, 2)) if levels is None else 1.0 / (float(levels[1]) - black64)).astype(np.float32)
+    weights = bilinear_weights(pattern, matrix)
+    out = np.empty((h, w, 3), np.float32)
+    kind = 0 if x.dtype == np.uint16 else 1
+    ptr = kernels.pointer
+
+    def band(y0, y1):
+        scratch = np.empty(6 * ((w + 1) // 2 + 2), np.float32)
+        lib.demosaic_rows(ptr(x), kind, x.strides[0] // x.itemsize, h, w, ptr(black), ptr(scale), ptr(weights),
+                          int(y0), int(y1), ptr(out), ptr(scratch))
+
+    kernels.in_bands(band, 0, h)
+    return torch.from_numpy(out)
 
 
 def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None) -> torch.Tensor:
@@ -138,13 +116,12 @@ def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None) -> torch.Tensor
     pixel on the fly (`rgb = matrix @ camera_rgb`: steps 5-6 fused, saving a pass).
     `levels` = (black, white), when given, normalises raw digital numbers on the fly (eq. 22
     per CFA position, `black` a 2×2 array), saving another.
-    Returns an H×W×3 float32 tensor (a view of channel-planar storage). On CPU, inside
-    `compiled_kernels`, two compiled kernels do it in two passes; otherwise the eager
-    polyphase implementation below.
+    Returns an H×W×3 float32 tensor. On CPU one pass of the C kernel (`kernels.c`), or, where
+    it is unavailable, the torch polyphase implementation below (a view of planar storage).
     """
     x = torch.as_tensor(mosaic)
     if x.device.type == "cpu" and x.ndim == 2:
-        out = _demosaic_compiled(x, pattern, matrix, levels)
+        out = _demosaic_native(x, pattern, matrix, levels)
         if out is not None:
             return out
     h, w = x.shape

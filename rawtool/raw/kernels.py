@@ -1,75 +1,120 @@
-"""Compiled kernels for the raw pipeline's per-pixel passes, and huge-page buffers.
+"""The raw pipeline's per-pixel passes in C (`kernels.c`), built once per machine, run on threads.
 
-TorchInductor fuses a pass over a 12 MP image into one C++ loop (2-3× faster than eager
-torch here), but compiling costs seconds once per process: kernels run compiled only inside
-`compiled_kernels` (or with RAWTOOL_COMPILE=1), and fall back to eager where compilation fails.
+Built on first use with the system's C compiler (`$CC`, else `cc`) into a cache folder
+(`$RAWTOOL_CACHE_DIR`, else `$XDG_CACHE_HOME/rawtool` or `~/.cache/rawtool`), keyed by the
+source, the compiler and the flags, and loaded with ctypes in about a millisecond afterwards.
+Each call splits its rows over `torch.get_num_threads()` Python threads (ctypes releases the
+GIL). Where no compiler works, `library()` is None and callers take their torch path;
+`RAWTOOL_NATIVE=0` (or `native_kernels(False)`) forces that path.
 """
 
 import contextlib
 import ctypes
-import ctypes.util
+import hashlib
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
+import numpy as np
 import torch
 
-_compile = {"wanted": False}
+SOURCE = Path(__file__).with_name("kernels.c")
+FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
+_state = {"enabled": True, "library": None, "error": None, "pools": {}}
+
+_P, _I, _F, _D = ctypes.c_void_p, ctypes.c_int, ctypes.c_float, ctypes.c_ssize_t
+SIGNATURES = {
+    "demosaic_rows": (None, [_P, _I, _D, _I, _I, _P, _P, _P, _I, _I, _P, _P]),
+    "display_codes": (None, [_P, _D, _D, _F, _P, _I, _P, _I]),
+    "bracket": (_D, [_P, _D, _D, _F, _F, _P, _P, _D]),
+}
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept."""
+    if os.environ.get("RAWTOOL_CACHE_DIR"):
+        return Path(os.environ["RAWTOOL_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "rawtool"
+
+
+def _build() -> Path:
+    """Compile kernels.c into the cache (temp file, then rename: concurrent builds are safe)."""
+    cc = os.environ.get("CC") or "cc"
+    if shutil.which(cc) is None:
+        raise OSError(f"no C compiler {cc!r} on PATH (set CC)")
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.split("\n")[0]
+    key = hashlib.sha256("\0".join([SOURCE.read_text(), cc, version, *FLAGS]).encode()).hexdigest()[:16]
+    target = cache_dir() / f"kernels-{key}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+        os.close(fd)
+        try:
+            done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+            if done.returncode:
+                raise OSError(f"{cc} failed on {SOURCE.name}: {done.stderr.strip().splitlines()[-1:]}")
+            os.replace(tmp, target)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    return target
+
+
+def library():
+    """The loaded kernels (with argument types set), built on first use; None where disabled or
+    where building failed (the reason is in `describe()`, and a one-line warning on stderr)."""
+    if os.environ.get("RAWTOOL_NATIVE") == "0" or not _state["enabled"]:
+        return None
+    if _state["library"] is None and _state["error"] is None:
+        try:
+            lib = ctypes.CDLL(str(_build()))
+            for name, (restype, argtypes) in SIGNATURES.items():
+                getattr(lib, name).restype = restype
+                getattr(lib, name).argtypes = argtypes
+            _state["library"] = lib
+        except OSError as e:
+            _state["error"] = str(e)
+            print(f"rawtool: C kernels unavailable ({e}); using the slower torch path", file=sys.stderr)
+    return _state["library"]
+
+
+def describe() -> str:
+    """Which implementation runs the per-pixel passes, for manifests."""
+    if library() is not None:
+        return "C kernels"
+    reason = "RAWTOOL_NATIVE=0" if os.environ.get("RAWTOOL_NATIVE") == "0" or not _state["enabled"] else _state["error"]
+    return f"torch ({reason})"
 
 
 @contextlib.contextmanager
-def compiled_kernels(enabled: bool = True):
-    """Inside, `CompiledKernel`s run compiled (TorchInductor) instead of the eager paths.
-
-    Off by default: compiling costs ~7 s once per process (TorchInductor's start-up; C++
-    builds are cached on disk), which only a batch of frames earns back (a 12 MP frame
-    takes ~0.3 s compiled against ~0.9 s eager on one core). `RAWTOOL_COMPILE=1` turns it
-    on everywhere, `RAWTOOL_COMPILE=0` off everywhere (overriding this switch).
-    """
-    previous = _compile["wanted"]
-    _compile["wanted"] = enabled
+def native_kernels(enabled: bool = True):
+    """Inside, the C kernels are used (the default) or not (the torch paths)."""
+    previous = _state["enabled"]
+    _state["enabled"] = enabled
     try:
         yield
     finally:
-        _compile["wanted"] = previous
+        _state["enabled"] = previous
 
 
-class CompiledKernel:
-    """`fn` compiled by TorchInductor into one fused C++ loop on first use (for any image size),
-    when wanted (see `compiled_kernels`); None otherwise or where compilation fails, and the
-    caller takes its eager path. Pattern and curve constants are Python values, so each
-    pattern compiles once. A kernel keeps the thread count of its first call."""
-
-    def __init__(self, fn):
-        self.fn = fn
-        self.compiled = None
-        self.failed = False
-
-    def __call__(self, *args):
-        env = os.environ.get("RAWTOOL_COMPILE")
-        if self.failed or env == "0" or not (_compile["wanted"] or env == "1"):
-            return None
-        if self.compiled is None:
-            self.compiled = torch.compile(self.fn, dynamic=True)
-        try:
-            return self.compiled(*args)
-        except Exception:  # no C++ compiler, or an unsupported platform: stay correct, lose speed
-            self.failed = True
-            return None
+def in_bands(fn, start: int, stop: int) -> list:
+    """`fn(a, b)` over [start, stop) split into one band per thread, run in parallel; the results."""
+    n = max(1, min(torch.get_num_threads(), stop - start))
+    edges = np.linspace(start, stop, n + 1).astype(int)
+    if n == 1:
+        return [fn(start, stop)]
+    pool = _state["pools"].get(n) or _state["pools"].setdefault(n, ThreadPoolExecutor(n))
+    return list(pool.map(fn, edges[:-1], edges[1:]))
 
 
-_LIBC = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True) if os.name == "posix" else None
-_MADV_HUGEPAGE = 14
+if hasattr(os, "register_at_fork"):  # a forked child has none of the pools' threads
+    os.register_at_fork(after_in_child=_state["pools"].clear)
 
 
-def empty_hugepages(shape, dtype=torch.float32) -> torch.Tensor:
-    """`torch.empty`, with Linux transparent huge pages requested for large buffers.
-
-    A fresh 145 MB image costs ~35k page faults on first touch (70 ms on one core here, as
-    much as computing it); 2 MB pages cut that to a few dozen. Elsewhere: plain `torch.empty`.
-    """
-    t = torch.empty(shape, dtype=dtype)
-    nbytes = t.numel() * t.element_size()
-    if _LIBC is not None and nbytes >= 1 << 23 and hasattr(_LIBC, "madvise"):
-        start = (t.data_ptr() + 4095) & ~4095
-        end = (t.data_ptr() + nbytes) & ~4095
-        _LIBC.madvise(ctypes.c_void_p(start), ctypes.c_size_t(end - start), _MADV_HUGEPAGE)
-    return t
+def pointer(a: np.ndarray) -> int:
+    """The address of an array's first element (for the ctypes calls)."""
+    return a.ctypes.data

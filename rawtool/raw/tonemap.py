@@ -4,14 +4,19 @@ Conventions: images are float32 torch tensors, H×W×3, linear; `display` images
 [0, 1], display-encoded (sRGB). Exposure `white` is the linear value mapped to display white.
 """
 
+import functools
+
 import numpy as np
 import torch
 
+from rawtool.raw import kernels
 from rawtool.raw.cfa import demosaic_bilinear
-from rawtool.raw.kernels import CompiledKernel, empty_hugepages
 from rawtool.raw.levels import normalise
 
 SRGB_LINEAR_LIMIT = 0.0031308
+# Segments of the interpolated sRGB table of the C kernel: 4.6e-3 codes of 16 bits at most
+# from eq. 21 (h²/8 · max |f''| · 65535, h = 2^-16, at the curve's knee).
+TABLE_SEGMENTS = 1 << 16
 CURVES = ("srgb", "reinhard", "log")
 # Luminance weights of linear sRGB (the middle row of eq. 19).
 LUMINANCE = (0.2126729, 0.7151522, 0.0721750)
@@ -22,8 +27,10 @@ def srgb_encode(z: torch.Tensor) -> torch.Tensor:
 
     Evaluated branch-free as `power(max(z, t)) + 12.92 min(z - t, 0)`: the power branch at
     the threshold t equals 12.92 t (the curve is continuous), so below t this is 12.92 z.
+    float32, or float64 for a float64 `z`.
     """
-    z = torch.as_tensor(z, dtype=torch.float32)
+    z = torch.as_tensor(z)
+    z = z if z.dtype == torch.float64 else z.float()
     out = z.clamp_min(SRGB_LINEAR_LIMIT).pow_(1 / 2.4).mul_(1.055).sub_(0.055)
     return out.add_((z - SRGB_LINEAR_LIMIT).clamp_max_(0), alpha=12.92)
 
@@ -34,15 +41,37 @@ def memory_order(z: torch.Tensor) -> torch.Tensor:
     return z.permute(order).reshape(-1)
 
 
+def _bracket(flat: np.ndarray, lo: float, hi: float):
+    """(values below `lo`, NaNs, the values in [lo, hi]) of a 1-D float32 array in one pass
+    (the C kernel on threads, else numpy); None when more than 1/16 fall inside."""
+    lib = kernels.library()
+    if lib is None:
+        below, at_least = np.count_nonzero(flat < lo), np.count_nonzero(flat >= lo)
+        inside = flat[(flat >= lo) & (flat <= hi)]
+        return (below, flat.size - below - at_least, inside) if inside.size <= flat.size // 16 else None
+
+    def band(a, b):
+        counts, buffer = np.zeros(2, np.intp), np.empty((b - a) // 16, np.float32)
+        k = lib.bracket(kernels.pointer(flat), int(a), int(b), lo, hi, kernels.pointer(counts),
+                        kernels.pointer(buffer), buffer.size)
+        return counts, (buffer[:k] if k >= 0 else None)
+
+    parts = kernels.in_bands(band, 0, flat.size)
+    if any(inside is None for _, inside in parts):
+        return None
+    below, nans = (int(v) for v in sum(counts for counts, _ in parts))
+    return below, nans, np.concatenate([inside for _, inside in parts])
+
+
 def percentile(z: torch.Tensor, p: float) -> float:
     """`numpy.percentile(z, p)` (linear interpolation between order statistics), exactly.
 
     For large images, selection instead of a full partition: a strided sample gives a bracket
     [lo, hi] that holds the two order statistics needed; one pass counts the values below
     `lo` and keeps those inside (0.6 % of them), and only those are partitioned. Falls back
-    to numpy when the bracket misses (never wrong, only slower).
+    to numpy when the bracket misses (never wrong, only slower). NaN anywhere gives NaN.
     """
-    flat = memory_order(torch.as_tensor(z, dtype=torch.float32)).numpy()
+    flat = np.ascontiguousarray(memory_order(torch.as_tensor(z, dtype=torch.float32)).numpy())
     n = flat.size
     if n >= 1 << 22:
         rank = p / 100 * (n - 1)
@@ -51,10 +80,11 @@ def percentile(z: torch.Tensor, p: float) -> float:
         sample = flat[:: n >> 18]
         lo = float(np.quantile(sample, p / 100 - 0.003)) if p / 100 > 0.003 else -np.inf
         hi = float(np.quantile(sample, p / 100 + 0.003)) if p / 100 < 0.997 else np.inf
-        at_least_lo = flat >= lo
-        below = n - np.count_nonzero(at_least_lo)
-        inside = flat[at_least_lo & (flat <= hi)]
-        if below <= k and k2 - below < inside.size:
+        found = _bracket(flat, lo, hi)
+        if found is not None and found[1]:
+            return float("nan")
+        if found is not None and found[0] <= k and k2 - found[0] < found[2].size:
+            below, _, inside = found
             a, b = np.partition(inside, (k - below, k2 - below))[[k - below, k2 - below]]
             return float(a + (rank - k) * (b - a))
     return float(np.percentile(flat, p))
@@ -68,21 +98,27 @@ def exposure_white(rgb: torch.Tensor, p: float = 97.0, exposure: float | None = 
     return white
 
 
-def _srgb_codes(z: torch.Tensor, gain: torch.Tensor, top: float) -> torch.Tensor:
-    """round(top · srgb(clip(gain · z, 0, 1))) as int32 (eq. 21), for one compiled pass.
-
-    The power is `exp2(log2(z) / 2.4)`: a quarter faster than `pow` compiled and, like it,
-    within 1e-6 relative of the exact curve, so a code differs from `srgb_encode`'s (and
-    from the exactly rounded one) at most by one (tested on every code's threshold).
-    int32, not uint16: inductor vectorises conversions to the one, not the other.
-    """
-    d = (z * gain).clamp(0, 1)
-    power = torch.exp2(torch.log2(d.clamp_min(SRGB_LINEAR_LIMIT)) * (1 / 2.4))
-    d = power.mul(1.055).sub(0.055) + (d - SRGB_LINEAR_LIMIT).clamp_max(0) * 12.92
-    return (d.clamp(0, 1) * top + 0.5).to(torch.int32)
+@functools.lru_cache(maxsize=2)
+def display_table(top: float) -> np.ndarray:
+    """The C kernel's sRGB table: top · srgb(i / n) for i = 0 … n (eq. 21, in float64), and
+    a copy of the last value (the interpolation's right end at 1)."""
+    table = srgb_encode(torch.arange(TABLE_SEGMENTS + 1, dtype=torch.float64) / TABLE_SEGMENTS).numpy() * top
+    return np.append(table, table[-1]).astype(np.float32)
 
 
-_srgb_codes_kernel = CompiledKernel(_srgb_codes)
+def _display_codes_native(rgb: torch.Tensor, gain: float, bits: int):
+    """round(top · srgb(clip(gain · rgb, 0, 1))) by the C kernel, as uint8/uint16 numpy
+    (within 0.005 codes of eq. 21 before rounding); None where the kernel is unavailable."""
+    lib = kernels.library()
+    if lib is None or rgb.device.type != "cpu":
+        return None
+    z = np.ascontiguousarray(rgb.numpy())
+    out = np.empty(z.shape, np.uint8 if bits == 8 else np.uint16)
+    table = display_table(float((1 << bits) - 1))
+    ptr = kernels.pointer
+    kernels.in_bands(lambda a, b: lib.display_codes(ptr(z), int(a), int(b), gain, ptr(table), TABLE_SEGMENTS,
+                                                     ptr(out), bits // 8), 0, z.size)
+    return out
 
 
 def reinhard(z: torch.Tensor, white: float | None = None) -> torch.Tensor:
@@ -123,9 +159,10 @@ def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = 
     §4.3's last paragraph, on the same exposure-normalised image (`white` defaults to the
     image's largest value, found beforehand). `ev` scales by 2^ev. With `bits` (8 or 16)
     the result is quantised (round to nearest) into a contiguous H×W×3 numpy array of
-    uint8/uint16; otherwise a float tensor in [0, 1]. Works in row chunks (few enough to start
-    few parallel regions, which stall on a busy machine; small enough to stay in cache); with
-    `srgb` and `bits`, inside `compiled_kernels`, each chunk is one compiled pass.
+    uint8/uint16; otherwise a float tensor in [0, 1]. `srgb` with `bits` is one pass of the
+    C kernel (`kernels.c`) where it is available; the torch path works in row chunks (few
+    enough to start few parallel regions, which stall on a busy machine; small enough to stay
+    in cache).
     """
     rgb = torch.as_tensor(rgb, dtype=torch.float32)
     if curve not in CURVES:
@@ -138,17 +175,14 @@ def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = 
         white = float((rgb * torch.tensor(LUMINANCE)).sum(-1).max()) * gain
     elif white is None and curve == "log":
         white = float(rgb.max()) * gain
+    if curve == "srgb" and bits is not None:
+        codes = _display_codes_native(rgb, gain, bits)
+        if codes is not None:
+            return codes, scale
     dtype = torch.float32 if bits is None else (torch.uint8 if bits == 8 else torch.uint16)
-    out = empty_hugepages(rgb.shape, dtype)
+    out = torch.empty(rgb.shape, dtype=dtype)
     top = None if bits is None else float((1 << bits) - 1)
-    fused = curve == "srgb" and top is not None and rgb.device.type == "cpu"
-    gain_t = torch.tensor(gain, dtype=torch.float32)
     for r0 in range(0, rgb.shape[0], chunk_rows):
-        codes = _srgb_codes_kernel(rgb[r0 : r0 + chunk_rows], gain_t, top) if fused else None
-        if codes is not None:  # one compiled pass per chunk, then narrow and interleave
-            for c in range(3):  # plane by plane: twice as fast as one permuted copy
-                out[r0 : r0 + chunk_rows, :, c].copy_(codes[..., c])
-            continue
         d = _display(rgb[r0 : r0 + chunk_rows] * gain, curve, white)
         if top is not None:
             d = d.mul_(top).add_(0.5)  # in [0.5, top + 0.5]: truncation in copy_ rounds

@@ -17,14 +17,10 @@ from rawtool.errors import RawtoolError
 from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, write_exr, write_png
-from rawtool.raw.kernels import compiled_kernels
+from rawtool.raw import kernels
 from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter
-
-# Compiled kernels save ~0.05 s per megapixel and cost ~7 s once per process: worth it from
-# about 150 MP of frames (a dozen 12 MP frames); a single file stays eager.
-COMPILE_MIN_PIXELS = 150e6
 
 
 @dataclass
@@ -90,12 +86,9 @@ def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = Non
         raise RawtoolError(f"{scene.artifact('ingest', 'frames')}: no frame named {unknown[0]!r}; "
                            f"frames are {', '.join(list(by_name)[:5])}…")
     config = {**asdict(opts), "frames": names, "linear_out": linear_out}
-    compiled = len(names) * int(np.prod(bayer.shape[1:3])) >= COMPILE_MIN_PIXELS
-    with StageWriter(scene, "tonemap", config) as w, compiled_kernels(compiled):
+    with StageWriter(scene, "tonemap", config) as w:
         w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
-        w.decide("kernels", "compiled" if compiled else "eager",
-                 f"{'at least' if compiled else 'under'} {COMPILE_MIN_PIXELS / 1e6:g} MP of frames: compiling "
-                 f"(~7 s once) {'pays' if compiled else 'would not pay'} for itself")
+        w.decide("kernels", kernels.describe(), "demosaic, percentile and sRGB passes")
         exposures = {}
         for name in progress_bar(names, "tonemap", "frame", progress):
             r = by_name[name]
