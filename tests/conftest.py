@@ -1,5 +1,7 @@
 """Shared fixtures: small synthetic scenes made once per session, and the real-data folder."""
 
+import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -18,6 +20,12 @@ def shared_data(*parts) -> Path:
     if not p.exists():
         pytest.skip(f"{p} not present (../shared is beside the repository only in CI and dev sessions)")
     return p
+
+
+def needs_compiler():
+    """Skip a test of the C kernels where no C compiler is installed (they then fall back)."""
+    if shutil.which(os.environ.get("CC") or "cc") is None:
+        pytest.skip("no C compiler: rawtool's C kernels are not built here")
 
 
 def make_scene(root: Path, preset="demo", **overrides) -> Scene:

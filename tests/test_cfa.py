@@ -8,6 +8,7 @@ from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, 
                              mosaic, parse_cfa)
 from rawtool.raw.kernels import library, native_kernels
 from rawtool.raw.levels import normalise
+from conftest import needs_compiler
 
 
 def reference_demosaic(x, pattern):
@@ -35,8 +36,10 @@ def reference_demosaic(x, pattern):
 @pytest.fixture(params=["native", "torch"])
 def kernels(request):
     """Run a test through the C kernel and through the torch path."""
+    if request.param == "native":
+        needs_compiler()
     with native_kernels(request.param == "native"):
-        assert (library() is not None) == (request.param == "native")  # CI has a C compiler
+        assert (library() is not None) == (request.param == "native")
         yield request.param
 
 
@@ -52,6 +55,7 @@ def test_demosaic_matches_neighbour_averages(name, shape, kernels):
 
 @pytest.mark.parametrize("layout", ["contiguous", "cropped", "float64"])
 def test_native_demosaic_equals_torch_with_levels_and_matrix(layout):
+    needs_compiler()
     rng = np.random.default_rng(5)
     dn = rng.integers(0, 4096, (35, 53)).astype(np.uint16)
     # rawpy's raw_image_visible is a crop of the full sensor: rows are strided

@@ -5,11 +5,18 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
+from conftest import needs_compiler
 from rawtool.raw import kernels
 from rawtool.raw.cfa import demosaic_bilinear, parse_cfa
 from rawtool.raw.tonemap import percentile, tonemap
+
+
+@pytest.fixture(autouse=True)
+def compiler():
+    needs_compiler()
 
 
 def fresh_state(monkeypatch):

@@ -6,6 +6,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+from conftest import needs_compiler
 from rawtool.raw.kernels import native_kernels
 from rawtool.raw.tonemap import exposure_white, log_curve, percentile, reinhard, srgb_encode, tonemap
 
@@ -34,6 +35,8 @@ def test_percentile_is_numpy_exact(n, p, seed):
 
 @pytest.mark.parametrize("native", [True, False])
 def test_percentile_exact_on_a_large_structured_image(native):
+    if native:
+        needs_compiler()
     # Striped content aliases with the strided sample; the result must still be exact.
     z = np.tile(np.arange(4096, dtype=np.float32) % 7, (1200, 1))
     with native_kernels(native):
@@ -92,6 +95,8 @@ def test_tonemap_curves_are_finite_on_extremes():
 
 @pytest.mark.parametrize("native", [True, False])
 def test_quantized_output_rounds_to_nearest_in_every_chunk(native):
+    if native:
+        needs_compiler()
     rng = np.random.default_rng(3)
     rgb = torch.from_numpy((rng.random((37, 5, 3)) * 1.2 - 0.1).astype(np.float32))
     ref = colour.cctf_encoding(np.clip(rgb.numpy().astype(np.float64), 0, 1), "sRGB")
@@ -106,6 +111,7 @@ def test_quantized_output_rounds_to_nearest_in_every_chunk(native):
 
 
 def test_native_codes_within_one_of_torch_on_every_code():
+    needs_compiler()
     # Every 16-bit code's boundary region: values just below, at and above each rounding threshold.
     y = (np.arange(1, 65536) - 0.5) / 65535
     z = colour.cctf_decoding(y, "sRGB")
