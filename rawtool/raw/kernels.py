@@ -56,7 +56,7 @@ def _build() -> Path:
         try:
             done = subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
             if done.returncode:
-                raise OSError(f"{cc} failed on {SOURCE.name}: {done.stderr.strip().splitlines()[-1:]}")
+                raise OSError(f"{cc} failed on {SOURCE}: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
             os.replace(tmp, target)
         finally:
             if os.path.exists(tmp):
@@ -86,8 +86,9 @@ def describe() -> str:
     """Which implementation runs the per-pixel passes, for manifests."""
     if library() is not None:
         return "C kernels"
-    reason = "RAWTOOL_NATIVE=0" if os.environ.get("RAWTOOL_NATIVE") == "0" or not _state["enabled"] else _state["error"]
-    return f"torch ({reason})"
+    if os.environ.get("RAWTOOL_NATIVE") == "0":
+        return "torch (RAWTOOL_NATIVE=0)"
+    return f"torch ({'switched off' if not _state['enabled'] else _state['error']})"
 
 
 @contextlib.contextmanager
