@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -28,27 +29,36 @@ def posed(tmp_path_factory):
 
 
 def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
-    """30 s of training on 10 noisy 160×120 views with COLMAP's poses; held-out views 0 and 8
-    (view 0 extrapolates: it is the end of the camera path). Measured on a quiet machine:
-    19.3 dB after 10 s, 22.6 dB after 30 s (the demo preset's 24 views at 240×180
-    pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
-    opts = train.TrainOptions(steps=100000, time_budget=30.0, eval_every_s=10.0)
+    """250 steps on 10 noisy 160×120 views with COLMAP's poses; held-out views 0 and 8 (view 0
+    extrapolates: it is the end of the camera path). Steps, not seconds, so that the floor does
+    not move with the machine's load: 20.86 dB here (twice, to 1e-5), ~40 s on 2 cores (the demo
+    preset's 24 views at 240×180 pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
+    opts = train.TrainOptions(steps=250, time_budget=None, eval_every_s=5.0)
     m = train.run(posed, opts, progress=True)  # the bar is fed every row (hidden off a TTY)
     f, d = m["figures"], m["decisions"]
     assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
     assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False
     assert d["holdout"]["value"] == ["view_000", "view_008"] and d["heldout_reference"]["value"].startswith("clean")
-    assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] > 20
-    assert f["heldout_psnr"] > 19.0
+    assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] == 250
+    assert f["heldout_psnr"] > 19.5
     with open(posed.artifact("train", "metrics")) as fh:
         rows = list(csv.DictReader(fh))
     assert {"step", "wall_s", "loss", "train_psnr", "heldout_psnr"} <= set(rows[0])
-    assert float(rows[-1]["wall_s"]) <= 30.0 * 1.2 and any(r["heldout_psnr"] for r in rows)
     held = [float(r["heldout_psnr"]) for r in rows if r["heldout_psnr"]]
-    assert held[-1] > held[0]  # still learning after the first evaluation at 10 s
+    assert len(held) >= 2 and held[-1] > held[0] + 3  # learning between the evaluations
     assert posed.artifact("train", "checkpoint").is_file()
     png, text = report.run(posed)
     assert Path(png).stat().st_size > 5000 and "held-out dB" in text
+
+
+def test_training_stops_at_its_time_budget(posed, tmp_path):
+    scene = Scene(tmp_path / "copy")
+    shutil.copytree(posed.root, scene.root, ignore=shutil.ignore_patterns("train*", ".train*"))
+    m = train.run(scene, train.TrainOptions(steps=100000, time_budget=5.0, eval_every_s=2.0), progress=False)
+    with open(scene.artifact("train", "metrics")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert 0 < m["figures"]["steps"] < 100000 and float(rows[-1]["wall_s"]) <= 5.0 * 1.2
+    assert m["figures"]["heldout_psnr"] is not None
 
 
 def test_interrupted_training_resumes(posed, tmp_path):
