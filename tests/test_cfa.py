@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from conftest import needs_compiler
 from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
                              mosaic, parse_cfa)
 from rawtool.raw.kernels import library, native_kernels
 from rawtool.raw.levels import normalise
-from conftest import needs_compiler
 
 
 def reference_demosaic(x, pattern):

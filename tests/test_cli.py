@@ -1,6 +1,7 @@
 """The command line as users run it: exit codes, one-line errors, nothing half written."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -36,6 +37,9 @@ def test_pipeline_and_status_json(tmp_path):
     st = json.loads(run("status", s, "--json").output)
     assert [st["stages"][k]["state"] for k in ("synth", "ingest", "tonemap")] == ["done"] * 3
     assert st["stages"]["ingest"]["manifest"]["figures"]["frames"] == 3
+    kernels = st["stages"]["tonemap"]["manifest"]["decisions"]["kernels"]["value"]
+    cc = os.environ.get("CC") or "cc"
+    assert kernels == ("C kernels" if shutil.which(cc) else f"torch (no C compiler {cc!r} on PATH (set CC))")
     (s / "raw" / "view_000.dng").write_bytes((s / "raw" / "view_002.dng").read_bytes())
     st = json.loads(run("status", s, "--json").output)
     assert st["stages"]["ingest"]["state"] == "stale" and st["stages"]["tonemap"]["state"] == "stale"

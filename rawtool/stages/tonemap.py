@@ -88,7 +88,8 @@ def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = Non
     config = {**asdict(opts), "frames": names, "linear_out": linear_out}
     with StageWriter(scene, "tonemap", config) as w:
         w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
-        w.decide("kernels", kernels.describe(), "demosaic, percentile and sRGB passes")
+        w.decide("kernels", kernels.describe(), "what ran the per-pixel passes (demosaic, percentile, sRGB): "
+                 "C kernels, or torch where no C compiler works")
         exposures = {}
         for name in progress_bar(names, "tonemap", "frame", progress):
             r = by_name[name]
