@@ -46,9 +46,10 @@ def _bracket(flat: np.ndarray, lo: float, hi: float):
     (the C kernel on threads, else numpy); None when more than 1/16 fall inside."""
     lib = kernels.library()
     if lib is None:
-        below, at_least = np.count_nonzero(flat < lo), np.count_nonzero(flat >= lo)
-        inside = flat[(flat >= lo) & (flat <= hi)]
-        return (below, flat.size - below - at_least, inside) if inside.size <= flat.size // 16 else None
+        at_least = flat >= lo
+        inside = flat[at_least & (flat <= hi)]
+        below = np.count_nonzero(flat < lo)  # with `at_least`, what neither counts is NaN
+        return (below, flat.size - below - np.count_nonzero(at_least), inside) if inside.size <= flat.size // 16 else None
 
     def band(a, b):
         counts, buffer = np.zeros(2, np.intp), np.empty((b - a) // 16, np.float32)
