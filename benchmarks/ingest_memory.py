@@ -26,7 +26,7 @@ import resource, sys, time
 from rawtool.scene import Scene
 from rawtool.stages import ingest
 t0 = time.perf_counter()
-ingest.run(Scene(sys.argv[1]), bin2x2=sys.argv[2] == "1", progress=False)
+ingest.run(Scene(sys.argv[1]), ingest.IngestOptions(bin2x2=sys.argv[2] == "1"), progress=False)
 print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 """
 

@@ -38,13 +38,13 @@ def attempt_rows(preset: str, n: int, attempts: list) -> list[str]:
 def run_preset(root: Path, preset: str, views: int | None, min_registered: float) -> None:
     scene = Scene(root / preset)
     t0 = time.perf_counter()
-    synth.run(scene, synth.config_for(preset, views=views), progress=False)
+    synth.run(scene, synth.SynthOptions(preset=preset, views=views), progress=False)
     print(f"\n{preset}: synth {time.perf_counter() - t0:.1f} s")
     header = (f"{'scene':<5} {'#':>2} {'seed':>4} {'reg':>7} {'px':>5} {'rot°':>6} {'max':>6} {'pos%':>6} {'max':>6} "
               f"{'extr s':>6} {'match':>6} {'map':>6} {'total':>6}  options")
     print(header)
     try:
-        m = poses.run(scene, poses.PosesConfig(min_registered=min_registered), progress=False)
+        m = poses.run(scene, poses.PosesOptions(min_registered=min_registered), progress=False)
     except poses.PosesFailed as e:
         n = len(scene.image_files())
         print("\n".join(attempt_rows(preset, n, e.attempts)))

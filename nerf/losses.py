@@ -11,8 +11,8 @@ normalises by the mask sum); regularisers are means over rays.
 
 import torch
 
-EPSILON = 1e-3
-POWER = 1.0
+from nerf.config import EPSILON, POWER
+
 # Floor of the loss weight's denominator: keeps ε → 0 with ŷ → 0 finite (1e-8 ≪ any ε used).
 MIN_DENOMINATOR = 1e-8
 

@@ -4,10 +4,11 @@ Conventions (used throughout `nerf/`):
 - Cameras use OpenCV/COLMAP axes: +x right, +y down, +z forward. `c2w` is the 4×4
   camera-to-world matrix (columns: the camera's x, y, z axes and its centre, in world
   coordinates). Pixel (row j, column i) has its centre at (u, v) = (i + 0.5, j + 0.5).
-- `intrinsics` are (fx, fy, cx, cy) in pixels; `distortion` is (k1, k2, p1, p2) of COLMAP's
-  OPENCV model, which also holds SIMPLE_RADIAL (k1 only) and RADIAL (k1, k2): see
-  `colmap_camera`. Normalised image coordinates are (x, y) = ((u - cx)/fx, (v - cy)/fy)
-  before distortion is applied.
+- `intrinsics` are (fx, fy, cx, cy) in pixels; `distortion` is (k1, k2, p1, p2), OpenCV's
+  radial and tangential terms (COLMAP's OPENCV model; its SIMPLE_RADIAL and RADIAL models are
+  the cases k2 = p1 = p2 = 0 and p1 = p2 = 0: the caller converts camera models to these).
+  Normalised image coordinates are (x, y) = ((u - cx)/fx, (v - cy)/fy) before distortion is
+  applied.
 - A ray is (origin, direction) with the direction *not* normalised: in camera coordinates it
   is (x, y, 1), so a world point o + t·d lies at z-depth t.
 - Batches are (B, …) float32 tensors; `image` is the (B,) index of the camera.
@@ -20,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from nerf.poses import average_pose
 
 UNDISTORT_ITERATIONS = 20
 
@@ -49,26 +52,6 @@ def make_cameras(c2w, intrinsics, width: int, height: int, distortion=None) -> C
     intrinsics = as_float(intrinsics).reshape(-1, 4)
     distortion = torch.zeros(len(c2w), 4) if distortion is None else as_float(distortion).reshape(-1, 4)
     return Cameras(c2w, intrinsics, distortion, int(width), int(height))
-
-
-def colmap_camera(model: str, params) -> tuple[list[float], list[float]]:
-    """(fx, fy, cx, cy) and (k1, k2, p1, p2) of a COLMAP camera model's parameter list.
-
-    SIMPLE_PINHOLE f,cx,cy; PINHOLE fx,fy,cx,cy; SIMPLE_RADIAL f,cx,cy,k; RADIAL f,cx,cy,k1,k2;
-    OPENCV fx,fy,cx,cy,k1,k2,p1,p2 (COLMAP's `src/colmap/sensor/models.h`).
-    """
-    p = [float(v) for v in params]
-    layouts = {
-        "SIMPLE_PINHOLE": lambda: ([p[0], p[0], p[1], p[2]], [0, 0, 0, 0]),
-        "PINHOLE": lambda: (p[:4], [0, 0, 0, 0]),
-        "SIMPLE_RADIAL": lambda: ([p[0], p[0], p[1], p[2]], [p[3], 0, 0, 0]),
-        "RADIAL": lambda: ([p[0], p[0], p[1], p[2]], [p[3], p[4], 0, 0]),
-        "OPENCV": lambda: (p[:4], p[4:8]),
-    }
-    if model not in layouts:
-        raise ValueError(f"unsupported camera model {model!r}; expected one of {', '.join(layouts)}")
-    intrinsics, distortion = layouts[model]()
-    return intrinsics, [float(v) for v in distortion]
 
 
 def distort(x, y, k):
@@ -130,17 +113,6 @@ def project(cameras: Cameras, image, points):
     xd, yd = distort(p[:, 0] / z, p[:, 1] / z, cameras.distortion[image])
     fx, fy, cx, cy = cameras.intrinsics[image].unbind(-1)
     return torch.stack([fx * xd + cx, fy * yd + cy], -1), z
-
-
-def average_pose(c2w) -> torch.Tensor:
-    """The mean camera (LLFF's `poses_avg` in OpenCV axes): mean centre, mean forward axis,
-    down axis orthogonalised against it. (N, 4, 4) → (4, 4)."""
-    forward = torch.nn.functional.normalize(c2w[:, :3, 2].mean(0), dim=0)
-    right = torch.nn.functional.normalize(torch.linalg.cross(c2w[:, :3, 1].mean(0), forward), dim=0)
-    down = torch.linalg.cross(forward, right)
-    pose = torch.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, c2w[:, :3, 3].mean(0)
-    return pose
 
 
 @dataclass

@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 
 from nerf import losses
+from nerf.config import TrainConfig
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
@@ -41,44 +42,6 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
 METRIC_COLUMNS = ("step", "wall_s", "loss", "train_psnr", "heldout_psnr", "lr", "samples_per_ray", "occupied",
                   "skipped_steps")
-
-
-@dataclass
-class TrainConfig:
-    """Every option of a training run (defaults: the fast CPU configuration for RawNeRF)."""
-
-    steps: int = 3000
-    time_budget: float | None = None  # seconds of training; the schedule then ends with the budget
-    batch_rays: int = 2048
-    seed: int = 0
-    device: str = "cpu"
-    mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
-    epsilon: float = losses.EPSILON
-    power: float = losses.POWER
-    regulariser: str = "weight_variance"  # or "distortion" or "none"
-    regulariser_weight: float = 0.1
-    regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
-    lr_density: float = 0.1
-    lr_grid: float = 0.1
-    lr_net: float = 0.01
-    lr_final_ratio: float = 0.05
-    warmup_steps: int = 20
-    clip_value: float = 0.1
-    clip_norm: float = 0.1
-    density_encoder: str = "grid"
-    colour_encoder: str = "grid"
-    field_options: dict = dataclass_field(default_factory=lambda: {"colour_components": 3})
-    resolution: tuple = (256, 192, 64)
-    initial_resolution: tuple = (128, 96, 32)
-    growth: tuple = (500,)  # steps at which the resolution steps up
-    samples_per_ray: int = 32
-    occupancy_resolution: tuple = (64, 64, 64)
-    occupancy_alpha: float = 1e-2
-    occupancy_every: int = 16
-    occupancy_start: int = 32
-    log_every: int = 50
-    eval_every_s: float = 0.0  # training seconds between `evaluate` calls (0: only at the end)
-    checkpoint_every_s: float = 60.0  # training seconds between checkpoints (always one at the end)
 
 
 @dataclass

@@ -7,7 +7,8 @@ files written per stage, and the pictures to look at.
 import sys
 from pathlib import Path
 
-from rawtool.scene import STAGES, Scene
+from rawtool.scene import Scene, stage_table
+from rawtool.stages.evaluate import EvalOutput
 
 
 def db(value) -> str:
@@ -22,12 +23,12 @@ def main(root: str) -> int:
     print(f"summary of {scene.root}")
     if ev:
         f = ev["figures"]
-        truth = ", ".join(ev["decisions"]["ground_truth"]["value"])
+        truth = ", ".join(sorted(set(EvalOutput.read(scene).ground_truth.values())))
         print(f"  held-out PSNR (affine-aligned sRGB, vs {truth}, {f['views']} views): "
               f"noisy input {db(f.get('noisy_input_psnr'))} → RawNeRF render {db(f.get('rawnerf_psnr'))}"
               + (f", LDR baseline {db(f['ldr_baseline_psnr'])}" if "ldr_baseline_psnr" in f else ""))
     print("  files written:")
-    for name in STAGES:
+    for name in stage_table():
         m = status[name]["manifest"]
         if m:
             seconds = m["timings"].get("total_s", 0)

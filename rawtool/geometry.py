@@ -7,6 +7,8 @@ Conventions (every function here, no files, no state):
 - `centres` are N×3 camera centres, `points` M×3 world points, `z` depths along a camera's
   +z axis (z-depth, the quantity LLFF's bounds and synth's depth maps hold).
 - A similarity `(s, R, t)` maps x ↦ s·R·x + t.
+- `average_pose` (the mean camera: forward-facing normalisation, the spiral) is `nerf.poses`'s,
+  which runs on these numpy arrays as on the NeRF backend's tensors and imports no torch.
 - LLFF (`poses_bounds.npy`) stores 3×5 blocks `[R | t | hwf]` whose rotation columns are
   [down, right, backwards]; nerfstudio and NeRF's Blender data use OpenGL axes
   [right, up, backwards]. The converters below are the only place these axes are spelled.
@@ -15,6 +17,8 @@ Conventions (every function here, no files, no state):
 from __future__ import annotations
 
 import numpy as np
+
+from nerf.poses import average_pose  # noqa: F401  (one average pose for numpy and torch; no torch import)
 
 # Camera axes of other conventions, as columns expressed in OpenCV camera axes.
 OPENCV_TO_LLFF = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # [y, x, -z]
@@ -152,22 +156,6 @@ def detect_layout(c2w, max_forward_angle_deg: float = 45.0) -> tuple[str, float]
     """
     angle = float(viewing_spread_deg(c2w).max())
     return ("forward" if angle <= max_forward_angle_deg else "360"), angle
-
-
-def average_pose(c2w) -> np.ndarray:
-    """The mean camera (4×4, OpenCV axes): mean centre, mean forward, orthonormalised against
-    the mean down vector (LLFF's `poses_avg`, in OpenCV axes)."""
-    c2w = np.asarray(c2w, dtype=np.float64)
-    centre = c2w[:, :3, 3].mean(0)
-    forward = c2w[:, :3, 2].sum(0)
-    forward /= np.linalg.norm(forward)
-    down = c2w[:, :3, 1].sum(0)
-    right = np.cross(down, forward)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    out = np.eye(4)
-    out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = right, down, forward, centre
-    return out
 
 
 def focus_point(c2w) -> np.ndarray:

@@ -14,12 +14,14 @@ Manifest keys (all stages): `stage`, `schema`, `rawtool_version`, `command`, `st
 `finished` (ISO 8601 UTC), `config` (the stage's options), `inputs` (relative path →
 {size, mtime_ns, sha256}), `decisions` (name → {value, why}: what the stage did or left out and
 why), `timings` (name → seconds), `figures` (key numbers), `outputs` (relative paths),
-`warnings` (one line each).
+`warnings` (one line each), `output` (the stage's typed record for later stages: see
+`rawtool.declare.Record`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import hashlib
 import json
@@ -38,7 +40,7 @@ from rawtool.errors import RawtoolError
 
 MANIFEST = "manifest.json"
 RESUME_KEY = ".resume_key"
-SCHEMA = 1
+SCHEMA = 2  # 2: the stage's output record under `output`
 RAW_SUFFIXES = (".dng",)
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -156,20 +158,12 @@ def utc_now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-@dataclass(frozen=True)
-class StageSpec:
-    """A stage as the scene directory sees it: its command and the files it depends on."""
+def stage_table() -> dict:
+    """The pipeline's stages in order, name → declaration (`rawtool.declare.Stage`), built from
+    the stage modules' declarations."""
+    from rawtool.stages import stages
 
-    name: str
-    summary: str
-    inputs: Callable[["Scene"], list[Path]]
-    upstream: tuple[str, ...] = ()
-    command: str | None = None  # the command that writes it, when not `rawtool NAME`
-
-    def command_for(self, root) -> str:
-        """The command line that makes this stage for the scene at `root`."""
-        word, *options = (self.command or self.name).split()
-        return " ".join(["rawtool", word, str(root), *options])
+    return stages()
 
 
 class Scene:
@@ -235,7 +229,8 @@ class Scene:
         """The manifest of an upstream stage, or a one-line error naming the command to run."""
         m = self.read_manifest(stage)
         if m is None:
-            command = STAGES[stage].command_for(self.root) if stage in STAGES else f"rawtool {stage} {self.root}"
+            table = stage_table()
+            command = table[stage].command_for(self.root) if stage in table else f"rawtool {stage} {self.root}"
             raise RawtoolError(f"{self.stage_dir(stage) / MANIFEST}: missing; run `{command}` first")
         return m
 
@@ -249,11 +244,11 @@ class Scene:
 
     def state(self, stage: str) -> tuple[str, list[str]]:
         """('done' | 'stale' | 'missing', reasons) of a stage, upstream stages included."""
-        spec = STAGES[stage]
+        spec = stage_table()[stage]
         m = self.read_manifest(stage)
         if m is None:
             return "missing", []
-        reasons = []
+        reasons = [] if m.get("schema") == SCHEMA else [f"written by an older rawtool (schema {m.get('schema')})"]
         recorded = m.get("inputs", {})
         current = {self.rel(p) for p in spec.inputs(self)}
         for rel in sorted(current - set(recorded)):
@@ -271,13 +266,15 @@ class Scene:
     def status(self) -> dict:
         """Each stage's state, reasons and manifest (None when missing), in pipeline order."""
         out = {}
-        for name in STAGES:
+        for name in stage_table():
             state, reasons = self.state(name)
             out[name] = {"state": state, "reasons": reasons, "manifest": self.read_manifest(name)}
         return out
 
 
-def _manifests_input(*stages: str) -> Callable[[Scene], list[Path]]:
+def manifests_input(*stages: str) -> Callable[[Scene], list[Path]]:
+    """A stage's inputs: the manifests of these upstream stages (those present)."""
+
     def inputs(scene: Scene) -> list[Path]:
         paths = (scene.stage_dir(stage) / MANIFEST for stage in stages)
         return [p for p in paths if p.is_file()]
@@ -285,46 +282,21 @@ def _manifests_input(*stages: str) -> Callable[[Scene], list[Path]]:
     return inputs
 
 
-def _raw_inputs(scene: Scene) -> list[Path]:
+def raw_inputs(scene: Scene) -> list[Path]:
+    """The DNG files and their sidecars."""
     files = scene.raw_files()
     return files + [s for s in map(scene.sidecar, files) if s is not None]
 
 
-def _poses_inputs(scene: Scene) -> list[Path]:
+def poses_inputs(scene: Scene) -> list[Path]:
     """The camera images (or, without any, the ingest manifest its previews come from) and
     any poses the scene ships."""
-    files = scene.image_files() or _manifests_input("ingest")(scene)
+    files = scene.image_files() or manifests_input("ingest")(scene)
     if scene.sparse_dir.is_dir():
         files += sorted(p for p in scene.sparse_dir.iterdir() if p.is_file())
     if scene.poses_bounds.is_file():
         files.append(scene.poses_bounds)
     return files
-
-
-# The pipeline, in order. Later stages join this table as they land.
-STAGES: dict[str, StageSpec] = {
-    s.name: s
-    for s in (
-        StageSpec("synth", "synthetic raw scene with ground truth", lambda scene: []),
-        StageSpec("ingest", "DNG + EXIF → normalised Bayer data + metadata", _raw_inputs),
-        StageSpec("poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", _poses_inputs),
-        StageSpec("bounds", "near/far per image and scene, scene normalisation",
-                  _manifests_input("poses"), upstream=("poses",)),
-        StageSpec("train", "RawNeRF (or the LDR baseline) trained on the scene",
-                  _manifests_input("ingest", "poses", "bounds"), upstream=("ingest", "poses", "bounds")),
-        StageSpec("train_ldr", "the LDR-NeRF baseline, for comparison",
-                  _manifests_input("ingest", "poses", "bounds"), upstream=("ingest", "poses", "bounds"),
-                  command="train --mode ldr"),
-        StageSpec("tonemap", "postprocessed sRGB previews (supplement §4.3)",
-                  _manifests_input("ingest"), upstream=("ingest",)),
-        StageSpec("render", "HDR renders (EXR), depth, opacity, tonemapped PNG, MP4 of camera paths",
-                  _manifests_input("train"), upstream=("train",)),
-        StageSpec("eval", "affine-aligned PSNR/SSIM of held-out views, comparison panels",
-                  _manifests_input("train", "train_ldr", "synth"), upstream=("train", "train_ldr")),
-        StageSpec("defocus", "synthetic defocus from a multiplane image (supplement §7)",
-                  _manifests_input("train"), upstream=("train",)),
-    )
-}
 
 
 @dataclass
@@ -388,8 +360,9 @@ class StageWriter:
         for p in paths:
             self.inputs[self.scene.rel(p)] = fingerprint(Path(p))
 
-    def commit(self) -> dict:
-        """Write the manifest and swap every temp folder in place; returns the manifest."""
+    def commit(self, output=None) -> dict:
+        """Write the manifest (with the stage's output record, a dataclass, under `output`) and
+        swap every temp folder in place; returns the manifest."""
         self.timings.setdefault("total_s", round(time.perf_counter() - self._t0, 3))
         stage_tmp = self.dir()
         (stage_tmp / RESUME_KEY).unlink(missing_ok=True)
@@ -413,6 +386,7 @@ class StageWriter:
             "figures": self.figures,
             "outputs": outputs,
             "warnings": self.warnings,
+            "output": None if output is None else dataclasses.asdict(output),
         }
         write_json_atomic(stage_tmp / MANIFEST, manifest)
         for t in self.targets:

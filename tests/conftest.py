@@ -29,8 +29,9 @@ def needs_compiler():
 
 
 def make_scene(root: Path, preset="demo", **overrides) -> Scene:
+    """`rawtool synth` of a preset with overrides (e.g. views=4, true_poses=True)."""
     scene = Scene(root)
-    synth.run(scene, synth.config_for(preset, **overrides), progress=False)
+    synth.run(scene, synth.SynthOptions(preset=preset, **overrides), progress=False)
     return scene
 
 
@@ -62,37 +63,20 @@ def assert_one_line_error(result, *needles):
         assert n in lines[0], lines[0]
 
 
-def ship_true_poses(scene: Scene) -> None:
-    """Write the synthetic cameras as the scene's LLFF `poses_bounds.npy`, so that `poses`
-    reads them instead of running COLMAP (fast and exact, for tests past the poses stage)."""
-    import json
-
-    import numpy as np
-
-    from rawtool.io import colmap
-
-    gt = json.loads(scene.artifact("synth", "cameras").read_text())
-    c2w = np.stack([v["camera"]["c2w"] for v in gt["views"]])
-    near_far = np.array([[0.9 * v["depth_range"][0], 1.1 * v["depth_range"][1]] for v in gt["views"]])
-    cam = gt["views"][0]["camera"]
-    colmap.write_poses_bounds(scene.poses_bounds, c2w, near_far, cam["height"], cam["width"], cam["fx"])
+def small_settings(steps: int) -> dict:
+    """`rawtool train --set` values for a tiny field (low resolution, few samples): seconds, not minutes."""
+    return {"samples_per_ray": 16, "initial_resolution": (16, 12, 8), "resolution": (32, 24, 16),
+            "growth": (steps // 3,), "occupancy_resolution": (16, 16, 16), "occupancy_start": 8,
+            "occupancy_every": 8, "log_every": 10, "warmup_steps": 5, "field_options": {"colour_components": 4}}
 
 
 def train_small(scene: Scene, steps: int = 120, mode: str = "raw", seed: int = 0) -> dict:
-    """`rawtool train` on a tiny configuration (low resolution, few samples): seconds, not minutes."""
-    from dataclasses import replace
-
+    """`rawtool train` (the stage's own call) with a tiny field."""
     from rawtool.stages import train
-    from test_nerf_trainer import SMALL
 
-    def small_config(opts, *sizing):  # sizing: space, width, height, snr (unused: SMALL is tiny)
-        return replace(SMALL, steps=opts.steps, batch_rays=opts.batch_rays, growth=(steps // 3,), seed=opts.seed,
-                       mode=opts.mode, time_budget=None)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train.TrainOptions, "train_config", small_config)
-        opts = train.TrainOptions(steps=steps, time_budget=None, batch_rays=512, eval_views=1, mode=mode, seed=seed)
-        return train.run(scene, opts, progress=False)
+    opts = train.TrainOptions(steps=steps, time_budget=0, batch_rays=512, eval_views=1, mode=mode, seed=seed,
+                              checkpoint_every_s=1e9, trainer=small_settings(steps))
+    return train.run(scene, opts, progress=False)
 
 
 @pytest.fixture(scope="session")
@@ -100,8 +84,7 @@ def trained_scene(tmp_path_factory) -> Scene:
     """8 views, 64×48, true poses shipped, trained for a few seconds (view_000 held out)."""
     from rawtool.stages import bounds, ingest, poses
 
-    scene = make_scene(tmp_path_factory.mktemp("trained") / "s", views=8, width=64, height=48)
-    ship_true_poses(scene)
+    scene = make_scene(tmp_path_factory.mktemp("trained") / "s", views=8, width=64, height=48, true_poses=True)
     ingest.run(scene, progress=False)
     poses.run(scene, progress=False)
     bounds.run(scene)

@@ -8,6 +8,7 @@ import pytest
 
 from conftest import assert_one_line_error, run_cli
 from rawtool import geometry as g
+from rawtool.cameras import Cameras
 from rawtool.io import colmap
 from rawtool.io.images import write_png
 from rawtool.scene import Scene
@@ -43,11 +44,15 @@ def test_bounds_enclose_the_true_depth_range_within_2x(demo_bounds):
 
 def test_poses_bounds_rows_match_cameras_and_bounds(demo_bounds):
     scene, _ = demo_bounds
-    c2w, hwf, near_far = colmap.read_poses_bounds(scene.artifact("bounds", "poses_bounds"))
+    llff, near_far = colmap.read_poses_bounds(scene.artifact("bounds", "poses_bounds"))
     cams = json.loads(scene.artifact("poses", "cameras").read_text())
     b = json.loads(scene.artifact("bounds", "bounds").read_text())
-    np.testing.assert_allclose(c2w, np.stack([v["c2w"] for v in cams["views"]]), atol=1e-12)
+    np.testing.assert_allclose(llff.c2w, np.stack([v["c2w"] for v in cams["views"]]), atol=1e-12)
+    hwf = np.load(scene.artifact("bounds", "poses_bounds"))[:, [4, 9, 14]]  # every row's, as LLFF stores it
     np.testing.assert_allclose(hwf, np.tile([180, 240, cams["camera"]["fx"]], (12, 1)))
+    assert (llff.width, llff.height, llff.fx) == (240, 180, cams["camera"]["fx"])
+    assert "LLFF stores no distortion (this SIMPLE_RADIAL camera has k1=" in \
+        scene.read_manifest("bounds")["decisions"]["poses_bounds"]["why"]
     np.testing.assert_allclose(near_far, [[v["near"], v["far"]] for v in b["views"]])
 
 
@@ -61,14 +66,14 @@ def test_status_lists_poses_and_bounds_in_pipeline_order(demo_bounds):
 
 def test_tighten_and_overrides(demo_posed, demo_bounds):  # noqa: F811
     scene, default = demo_bounds
-    tight = stage.run(scene, stage.BoundsConfig(tighten=True))
+    tight = stage.run(scene, stage.BoundsOptions(tighten=True))
     assert tight["decisions"]["percentiles"]["value"] == [1.0, 99.0]
     assert tight["figures"]["near"] > default["figures"]["near"] and tight["figures"]["far"] <= default["figures"]["far"]
-    m = stage.run(scene, stage.BoundsConfig(near=30.0, far=150.0, layout="360"))
+    m = stage.run(scene, stage.BoundsOptions(near=30.0, far=150.0, layout="360"))
     assert (m["figures"]["near"], m["figures"]["far"]) == (30.0, 150.0)
     assert m["decisions"]["override"]["value"] == [30.0, 150.0]
     assert m["decisions"]["normalisation"]["value"]["layout"] == "360" and "--layout" in m["decisions"]["normalisation"]["why"]
-    _, _, near_far = colmap.read_poses_bounds(scene.artifact("bounds", "poses_bounds"))
+    _, near_far = colmap.read_poses_bounds(scene.artifact("bounds", "poses_bounds"))
     assert (near_far == [30.0, 150.0]).all()
     r = run_cli("bounds", scene.root, "--near", 5, "--far", 2)
     assert_one_line_error(r, "--far")
@@ -79,10 +84,10 @@ def test_tighten_and_overrides(demo_posed, demo_bounds):  # noqa: F811
 def test_fern_bounds_agree_with_llff_within_15_percent(fern_posed):  # noqa: F811
     scene, _, reference = fern_posed
     m = stage.run(scene)
-    ref_c2w, _, ref_near_far = colmap.read_poses_bounds(reference)
+    ref, ref_near_far = colmap.read_poses_bounds(reference)
     cams = json.loads(scene.artifact("poses", "cameras").read_text())
     est = np.stack([np.asarray(v["c2w"]) for v in cams["views"]])
-    scale = g.pose_errors(est, ref_c2w)["scale"]  # our units → LLFF's
+    scale = g.pose_errors(est, ref.c2w)["scale"]  # our units → LLFF's
     b = json.loads(scene.artifact("bounds", "bounds").read_text())
     ours = np.array([[v["near"], v["far"]] for v in b["views"]]) * scale
     rel = np.abs(ours / ref_near_far - 1)
@@ -101,7 +106,8 @@ def test_shipped_llff_bounds_and_360_detection(tmp_path):
     scene.images_dir.mkdir(parents=True)
     c2w = np.stack([c.c2w for c in orbit_cameras(6, 80, 60)])
     shipped = np.column_stack([np.linspace(1.0, 1.5, 6), np.linspace(8.0, 9.0, 6)])
-    colmap.write_poses_bounds(scene.poses_bounds, c2w, shipped, 60, 80, 70.0)
+    orbit = Cameras("PINHOLE", 80, 60, (70.0, 70.0, 40.0, 30.0), c2w, [f"v{i}" for i in range(6)])
+    colmap.write_poses_bounds(scene.poses_bounds, orbit, shipped)
     for i in range(6):
         write_png(scene.images_dir / f"v{i}.png", np.zeros((60, 80, 3), np.uint8))
     poses.run(scene, progress=False)
@@ -115,5 +121,5 @@ def test_shipped_llff_bounds_and_360_detection(tmp_path):
     assert not scene.artifact("bounds", "poses_bounds").exists()
     assert scene.state("bounds")[0] == "done"
     shipped[0, 0] = 0.5
-    colmap.write_poses_bounds(scene.poses_bounds, c2w, shipped, 60, 80, 70.0)
+    colmap.write_poses_bounds(scene.poses_bounds, orbit, shipped)
     assert scene.state("poses")[0] == "stale" and scene.state("bounds")[0] == "stale"

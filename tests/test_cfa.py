@@ -6,7 +6,7 @@ from hypothesis import given, settings, strategies as st
 
 from conftest import needs_compiler
 from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
-                             mosaic, parse_cfa)
+                             demosaic_bilinear_array, mosaic, parse_cfa)
 from rawtool.raw.kernels import library, native_kernels
 from rawtool.raw.levels import normalise
 
@@ -86,6 +86,22 @@ def test_fused_levels_equal_normalising_first(kernels):
     expected = demosaic_bilinear(normalise(dn, black, 4095), parse_cfa("GBRG")).numpy()
     got = demosaic_bilinear(dn, parse_cfa("GBRG"), levels=(black, 4095)).numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32, np.float64])
+def test_numpy_demosaic_equals_the_tensor_one(dtype, kernels):
+    import torch
+
+    rng = np.random.default_rng(6)
+    dn = rng.integers(0, 4096, (15, 22)).astype(dtype)[1:, 1:]  # strided rows, odd size
+    black, m = np.array([[500.0, 510.0], [520.0, 530.0]]), rng.normal(size=(3, 3))
+    for args in [(parse_cfa("GBRG"),), (parse_cfa("RGGB"), m, (black, 4095))]:
+        got = demosaic_bilinear_array(dn, *args)
+        assert isinstance(got, np.ndarray) and got.dtype == np.float32 and got.shape == dn.shape + (3,)
+        expected = demosaic_bilinear(dn, *args)
+        assert isinstance(expected, torch.Tensor)
+        assert np.array_equal(got, expected.numpy())
+        assert np.array_equal(demosaic_bilinear_array(torch.from_numpy(np.ascontiguousarray(dn)), *args), got)
 
 
 def test_demosaic_of_mosaic_of_constant_colour_is_exact():

@@ -1,12 +1,15 @@
 """`rawtool defocus` on a tiny trained scene: the cached MPI, Algorithm 1 on it, options and errors."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
 from conftest import assert_one_line_error, run_cli
 from nerf.mpi import defocus, over_composite
-from nerf.rays import average_pose, make_cameras
+from nerf.poses import average_pose
+from nerf.rays import make_cameras, ndc_space_for
 from nerf.views import render_image
 from rawtool.io.images import read_exr, read_image
 from rawtool.stages import defocus as stage
@@ -62,7 +65,11 @@ def test_zero_aperture_is_the_all_in_focus_image_and_matches_the_model(trained_s
                                   read_image(trained_scene.artifact("defocus", "sharp")))
     colour, alpha = cached_mpi(trained_scene)
     views, run = load_trained(trained_scene)
-    cams = make_cameras(average_pose(views.cameras.c2w)[None], views.cameras.intrinsics[:1], 64, 48)
+    reference = average_pose(views.cameras.c2w)
+    with np.load(trained_scene.artifact("defocus", "mpi")) as f:
+        assert json.loads(str(f["key"]))["pose"] == reference.tolist()  # baked at the average pose…
+    torch.testing.assert_close(torch.linalg.inv(reference), ndc_space_for(views.cameras, views.near, views.far).w2c)
+    cams = make_cameras(reference[None], views.cameras.intrinsics[:1], 64, 48)  # …the NDC reference camera
     direct = render_image(run.load_model().eval(), cams, 0)["rgb"]
     composite = over_composite(colour, alpha).numpy()
     assert np.abs(composite - direct).mean() / direct.mean() < 0.02  # the MPI holds the model's picture

@@ -124,6 +124,38 @@ def test_normalisation_forward_and_360():
         g.normalisation(cams, "forward", near=0.0)
 
 
+def test_average_pose_is_llffs_poses_avg_on_numpy_and_torch():
+    """The one average pose (nerf.poses, re-exported here) against LLFF's own `poses_avg`
+    (load_llff.py, in its OpenGL axes), on numpy arrays and on torch tensors alike."""
+    import torch
+
+    from nerf.poses import average_pose
+
+    def normalize(x):
+        return x / np.linalg.norm(x)
+
+    def poses_avg(poses):  # LLFF's, verbatim but for the hwf column
+        center = poses[:, :3, 3].mean(0)
+        vec2 = normalize(poses[:, :3, 2].sum(0))
+        up = poses[:, :3, 1].sum(0)
+        vec0 = normalize(np.cross(up, vec2))
+        vec1 = normalize(np.cross(vec2, vec0))
+        return np.stack([vec0, vec1, vec2, center], 1)
+
+    assert g.average_pose is average_pose
+    cams = c2w_stack(forward_facing_cameras(16, 64, 48, seed=3))
+    cams[:, :3, :3] = cams[:, :3, :3] @ axis_angle([0.2, 1, 0.1], 8)  # not all looking one way
+    ours = g.average_pose(cams)
+    np.testing.assert_allclose(g.c2w_to_opengl(ours)[:3], poses_avg(g.c2w_to_opengl(cams)), atol=1e-12)
+    np.testing.assert_array_equal(ours[3], [0, 0, 0, 1])
+    as_tensor = average_pose(torch.from_numpy(cams))
+    assert isinstance(as_tensor, torch.Tensor) and as_tensor.dtype == torch.float64
+    np.testing.assert_allclose(as_tensor.numpy(), ours, atol=1e-12)
+    single = average_pose(torch.from_numpy(cams).float())
+    assert single.dtype == torch.float32
+    np.testing.assert_allclose(single.numpy(), ours, atol=1e-6)
+
+
 def test_llff_round_trip_and_axes_of_a_known_pose():
     # A camera at (1, 2, 3) looking along world +x, image-down along world -z (z is up).
     c2w = look_at([1.0, 2.0, 3.0], [10.0, 2.0, 3.0])

@@ -1,4 +1,4 @@
-"""nerf.rays: COLMAP camera layouts, distortion round trips, rays against projection and
+"""nerf.rays: distortion round trips, rays against projection and
 against the scene generator, NDC and contraction properties."""
 
 import math
@@ -7,15 +7,18 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.rays import (ContractedSpace, NDCSpace, average_pose, colmap_camera, contract, contracted_distance,
+from nerf.poses import average_pose
+from nerf.rays import (ContractedSpace, NDCSpace, contract, contracted_distance,
                        contracted_space_for, distort, make_cameras, ndc_space_for, pixel_centres, pixel_rays,
                        project, space_from_dict, uncontracted_distance, undistort)
 from rawtool.synth.cameras import camera_rays, forward_facing_cameras, look_at
 
+# (fx, fy, cx, cy), (k1, k2, p1, p2) of lenses as COLMAP's distorted models hold them
+# (rawtool.cameras converts the models; tests/test_cameras.py checks it against pycolmap).
 MODELS = {
-    "SIMPLE_RADIAL": [300.0, 120.0, 90.0, -0.12],
-    "RADIAL": [300.0, 120.0, 90.0, -0.12, 0.03],
-    "OPENCV": [300.0, 310.0, 118.0, 92.0, -0.12, 0.03, 1e-3, -2e-3],
+    "SIMPLE_RADIAL": ([300.0, 300.0, 120.0, 90.0], [-0.12, 0.0, 0.0, 0.0]),
+    "RADIAL": ([300.0, 300.0, 120.0, 90.0], [-0.12, 0.03, 0.0, 0.0]),
+    "OPENCV": ([300.0, 310.0, 118.0, 92.0], [-0.12, 0.03, 1e-3, -2e-3]),
 }
 
 
@@ -30,23 +33,13 @@ def random_cameras(rng, n, model="OPENCV", width=240, height=180):
     for i in range(n):
         c2w[i, :3, :3] = random_rotation(rng)
         c2w[i, :3, 3] = rng.normal(size=3)
-    intrinsics, distortion = colmap_camera(model, MODELS[model])
+    intrinsics, distortion = MODELS[model]
     return make_cameras(c2w, [intrinsics] * n, width, height, [distortion] * n)
-
-
-def test_colmap_layouts():
-    assert colmap_camera("SIMPLE_PINHOLE", [5, 1, 2]) == ([5, 5, 1, 2], [0, 0, 0, 0])
-    assert colmap_camera("PINHOLE", [5, 6, 1, 2]) == ([5, 6, 1, 2], [0, 0, 0, 0])
-    assert colmap_camera("SIMPLE_RADIAL", MODELS["SIMPLE_RADIAL"])[1] == [-0.12, 0, 0, 0]
-    assert colmap_camera("RADIAL", MODELS["RADIAL"])[1] == [-0.12, 0.03, 0, 0]
-    assert colmap_camera("OPENCV", MODELS["OPENCV"]) == (MODELS["OPENCV"][:4], MODELS["OPENCV"][4:])
-    with pytest.raises(ValueError, match="FISHEYE"):
-        colmap_camera("FISHEYE", [1])
 
 
 @pytest.mark.parametrize("model", sorted(MODELS))
 def test_undistort_inverts_distort(model):
-    k = torch.tensor(colmap_camera(model, MODELS[model])[1])
+    k = torch.tensor(MODELS[model][1])
     x, y = torch.meshgrid(torch.linspace(-0.6, 0.6, 41), torch.linspace(-0.45, 0.45, 31), indexing="ij")
     xd, yd = distort(x, y, k)
     xu, yu = undistort(xd, yd, k)
@@ -177,7 +170,9 @@ def test_average_pose_and_space_round_trip():
     pose = average_pose(cams.c2w)
     torch.testing.assert_close(pose[:3, :3].T @ pose[:3, :3], torch.eye(3), rtol=0, atol=1e-5)
     assert float(torch.linalg.det(pose[:3, :3])) > 0
+    assert pose.dtype == cams.c2w.dtype and pose[3].tolist() == [0, 0, 0, 1]
     ndc = ndc_space_for(cams, 2.0, 9.0)
+    torch.testing.assert_close(ndc.w2c, torch.linalg.inv(pose))  # the NDC reference camera is the average pose
     again = space_from_dict(ndc.to_dict())
     assert again.to_dict() == ndc.to_dict()
     c = ContractedSpace(torch.tensor([1.0, 2.0, 3.0]), 2.5, 0.1)

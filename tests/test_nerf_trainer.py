@@ -2,29 +2,28 @@
 end-to-end training runs on small synthetic scenes (rawtool synth + ingest)."""
 
 import csv
-import importlib.util
 import math
 import signal
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 import torch
 
 from nerf.trainer import (METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at,
                           train)
-from rawtool.stages import ingest
+from rawtool.stages import bounds, ingest, poses
+from rawtool.stages import train as train_stage
 from conftest import make_scene
 
-BENCHMARK = Path(__file__).resolve().parents[1] / "benchmarks" / "nerf_speed.py"
 
 
-def benchmark_module():
-    """The benchmark's scene loader (one loader for the benchmark and these tests)."""
-    spec = importlib.util.spec_from_file_location("nerf_speed", BENCHMARK)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def prepared(scene):
+    """The training data of `rawtool train` on a synthetic scene with its true poses (the
+    stage's own `prepare`: one data path for the stage, the benchmarks and these tests)."""
+    ingest.run(scene, progress=False)
+    poses.run(scene, progress=False)
+    bounds.run(scene)
+    return train_stage.prepare(scene, train_stage.TrainOptions(eval_views=1))
 
 
 # A configuration small enough for tests: low resolution, few samples, small batches.
@@ -36,9 +35,8 @@ SMALL = TrainConfig(steps=40, batch_rays=256, samples_per_ray=16, initial_resolu
 
 @pytest.fixture(scope="module")
 def small_scene(tmp_path_factory):
-    scene = make_scene(tmp_path_factory.mktemp("nerf"), views=9, width=64, height=48)
-    ingest.run(scene, progress=False)
-    return benchmark_module().Benchmark(scene.root)
+    scene = make_scene(tmp_path_factory.mktemp("nerf"), views=9, width=64, height=48, true_poses=True)
+    return prepared(scene)
 
 
 def test_learning_rate_schedule():
@@ -109,7 +107,7 @@ def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
     (the bilinearly demosaiced noisy input scores 15.0 dB on this tiny, aliased scene; the
     benchmark measures the full-size scenes)."""
     cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512, eval_every_s=1e9)
-    result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=small_scene.heldout_psnr)
+    result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=small_scene.evaluate)
     assert result.heldout_psnr > 11.0, result.heldout_psnr
     assert result.skipped_steps == 0
     rows = read_metrics(tmp_path / "metrics.csv")
@@ -119,9 +117,8 @@ def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
 def test_exposure_correction_recovers_a_miscalibration(tmp_path):
     """Clean views at two shutter speeds, the fast one miscalibrated by (0.89, 0.93, 0.75)."""
     scene = make_scene(tmp_path / "scene", views=6, width=48, height=36, noise=False, shutters=[1 / 30, 1 / 120],
-                       miscalibration=[0.89, 0.93, 0.75])
-    ingest.run(scene, progress=False)
-    bench = benchmark_module().Benchmark(scene.root)
+                       miscalibration=[0.89, 0.93, 0.75], true_poses=True)
+    bench = prepared(scene)
     assert bench.data.n_shutters == 2
     cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512)
     result = train(bench.data, bench.space, cfg, tmp_path / "train")

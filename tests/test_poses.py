@@ -13,6 +13,7 @@ import pytest
 
 from conftest import assert_one_line_error, make_scene, run_cli, shared_data
 from rawtool import geometry as g
+from rawtool.cameras import Cameras
 from rawtool.io import colmap
 from rawtool.io.images import write_jpeg, write_png
 from rawtool.scene import Scene
@@ -52,7 +53,7 @@ def demo_posed(tmp_path_factory):
     """The demo preset with 12 views, posed with the sequential matcher (forced)."""
     def make():
         scene = make_scene(tmp_path_factory.mktemp("demo_poses"), "demo", views=12)
-        return scene, stage.run(scene, stage.PosesConfig(matcher="sequential"), progress=False)
+        return scene, stage.run(scene, stage.PosesOptions(matcher="sequential"), progress=False)
 
     return _once("demo", make)
 
@@ -63,7 +64,7 @@ def dark_posed(tmp_path_factory):
     real, 40 % must register (the 1/30 s half of the views does; the 1/120 s half is too noisy
     for SIFT at that brightness)."""
     scene = make_scene(tmp_path_factory.mktemp("dark_poses"), "dark", views=16, brightness=0.15)
-    cfg = stage.PosesConfig(min_registered=0.4, options=DARK_FORCED_FAILURE)
+    cfg = stage.PosesOptions(min_registered=0.4, options=DARK_FORCED_FAILURE)
     return scene, stage.run(scene, cfg, progress=False)
 
 
@@ -104,6 +105,9 @@ def test_outputs_agree_with_each_other_and_the_model(demo_posed):
     cams = json.loads(scene.artifact("poses", "cameras").read_text())
     assert cams["source"] == "colmap" and cams["model"] == "poses/sparse/0" and cams["unregistered"] == []
     model = colmap.model_poses(rec)
+    assert cams["camera"] == colmap.model_cameras(rec).camera_json() and cams["camera"]["model"] == "SIMPLE_RADIAL"
+    assert cams["camera"]["fx"] == cams["camera"]["fy"] == rec.cameras[1].params[0]
+    assert cams["camera"]["k1"] == rec.cameras[1].params[3]  # COLMAP's k
     for v in cams["views"]:
         np.testing.assert_allclose(v["c2w"], model[v["name"] + ".jpg"], atol=1e-9)
         assert (scene.root / v["file"]).is_file()
@@ -159,7 +163,7 @@ def test_previews_from_raw_frames_when_a_scene_has_no_jpegs(tmp_path):
     r = run_cli("poses", scene.root)
     assert_one_line_error(r, "run `rawtool ingest")
     ingest.run(scene, progress=False)
-    m = stage.run(scene, stage.PosesConfig(attempts=2), progress=False)
+    m = stage.run(scene, stage.PosesOptions(attempts=2), progress=False)
     assert m["decisions"]["images"]["value"] == "previews"
     assert m["figures"]["registered"] == 8 and m["figures"]["rotation_error_max_deg"] < 1.0
     assert list(m["inputs"]) == ["ingest/manifest.json"]
@@ -173,7 +177,7 @@ def test_previews_from_raw_frames_when_a_scene_has_no_jpegs(tmp_path):
 
 def test_sceaux_castle_registers_all_11_images(tmp_path):
     scene = copy_images(shared_data("multiview", "sceaux_castle", "images"), tmp_path / "sceaux")
-    m = stage.run(scene, stage.PosesConfig(max_image_size=800), progress=False)
+    m = stage.run(scene, stage.PosesOptions(max_image_size=800), progress=False)
     assert m["figures"]["registered"] == m["figures"]["images"] == 11
     assert m["decisions"]["matcher"]["value"] == "exhaustive"
     assert m["decisions"]["feature_size"]["value"] == 800
@@ -185,14 +189,15 @@ def test_sceaux_castle_registers_all_11_images(tmp_path):
 def test_fern_camera_centres_agree_with_llff(fern_posed):
     scene, m, reference = fern_posed
     assert m["figures"]["registered"] == 20
-    ref_c2w, hwf, _ = colmap.read_poses_bounds(reference)
+    ref, _ = colmap.read_poses_bounds(reference)
     cams = json.loads(scene.artifact("poses", "cameras").read_text())
     assert [v["name"] for v in cams["views"]] == [f"image{i:03d}" for i in range(20)]  # LLFF rows: name order
     est = np.stack([np.asarray(v["c2w"]) for v in cams["views"]])
-    e = g.pose_errors(est, ref_c2w)
+    e = g.pose_errors(est, ref.c2w)
     assert e["position_error"].max() / e["spread"] < 0.02
     assert e["rotation_error_deg"].max() < 1.0
-    assert cams["camera"]["fx"] * 8 == pytest.approx(hwf[0, 2], rel=0.05)  # images_8: 1/8 of LLFF's focal
+    assert cams["camera"]["fx"] * 8 == pytest.approx(ref.fx, rel=0.05)  # images_8: 1/8 of LLFF's focal
+    assert np.load(reference)[0, 14] == ref.fx  # hwf's f
 
 
 # -- shipped poses ----------------------------------------------------------------------------------------
@@ -223,13 +228,18 @@ def test_shipped_poses_bounds_only(tmp_path):
     scene.images_dir.mkdir(parents=True)
     cams = forward_facing_cameras(4, 80, 60)
     c2w = np.stack([c.c2w for c in cams])
-    colmap.write_poses_bounds(scene.poses_bounds, c2w, np.tile([2.0, 9.0], (4, 1)), 600, 800, 700.0)
+    shipped = Cameras("PINHOLE", 800, 600, (700.0, 700.0, 400.0, 300.0), c2w, [f"im{i}" for i in range(4)])
+    colmap.write_poses_bounds(scene.poses_bounds, shipped, np.tile([2.0, 9.0], (4, 1)))
     for i in range(4):
         write_png(scene.images_dir / f"im{i}.png", np.zeros((60, 80, 3), np.uint8))
     m = stage.run(scene, progress=False)
     assert m["decisions"]["colmap"]["value"] == "skipped" and m["figures"]["registered"] == 4
     out = json.loads(scene.artifact("poses", "cameras").read_text())
     assert out["camera"]["fx"] == pytest.approx(70.0) and out["camera"]["width"] == 80
+    assert out["camera"] == shipped.scaled(80, 60).camera_json()  # the hwf camera, scaled to the images
+    assert out["camera"]["model"] == "PINHOLE" and (out["camera"]["cx"], out["camera"]["cy"]) == (40.0, 30.0)
+    assert [v["name"] for v in out["views"]] == ["im0", "im1", "im2", "im3"]
+    assert "scaled ×0.1" in m["decisions"]["intrinsics"]["why"]
     np.testing.assert_allclose(out["views"][2]["c2w"], c2w[2], atol=1e-12)
     assert out["shipped_bounds"]["im3"] == [2.0, 9.0]
 
@@ -241,7 +251,8 @@ def test_poses_bounds_loads_as_llff_does(tmp_path):
     c2w = np.eye(4)
     c2w[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=float)
     c2w[:3, 3] = [1, 2, 3]
-    colmap.write_poses_bounds(tmp_path / "pb.npy", c2w[None], np.array([[0.5, 20.0]]), 480, 640, 500.0)
+    camera = Cameras("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0), c2w[None], ["a"])
+    colmap.write_poses_bounds(tmp_path / "pb.npy", camera, np.array([[0.5, 20.0]]))
     rows = np.load(tmp_path / "pb.npy")
     assert rows.shape == (1, 17)
     # LLFF's load_llff_data: reshape to 3×5, then [x, y, z] = [down, right, back] → [right, up, back] (OpenGL)
@@ -254,18 +265,24 @@ def test_poses_bounds_loads_as_llff_does(tmp_path):
     np.testing.assert_allclose(p[0, :, 3], [1, 2, 3])
     np.testing.assert_allclose(p[0, :, 4], [480, 640, 500])
     np.testing.assert_allclose(bds[0], [0.5, 20.0])
-    back, hwf, nf = colmap.read_poses_bounds(tmp_path / "pb.npy")
-    np.testing.assert_allclose(back[0], c2w, atol=1e-12)
+    back, nf = colmap.read_poses_bounds(tmp_path / "pb.npy")
+    np.testing.assert_allclose(back.c2w[0], c2w, atol=1e-12)
+    assert back.camera_json() == camera.camera_json() and (nf == [[0.5, 20.0]]).all()
 
 
 def test_transforms_json_loads_as_nerfstudio_does(tmp_path):
     c2w = np.eye(4)
     c2w[:3, :3] = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=float)
-    camera = {"model": "OPENCV", "width": 64, "height": 48, "fx": 50.0, "fy": 51.0, "cx": 32.0, "cy": 24.0,
-              "k1": 0.01, "k2": 0.0, "p1": 0.0, "p2": 0.0}
-    colmap.write_transforms_json(tmp_path / "transforms.json", camera, [("../images/a.jpg", c2w)])
+    camera = Cameras("OPENCV", 64, 48, (50.0, 51.0, 32.0, 24.0, 0.01, 0.0, 0.0, 0.0), c2w[None], ["a"])
+    colmap.write_transforms_json(tmp_path / "transforms.json", camera, ["../images/a.jpg"])
     tf = json.loads((tmp_path / "transforms.json").read_text())
     assert (tf["fl_x"], tf["fl_y"], tf["cx"], tf["cy"], tf["w"], tf["h"], tf["k1"]) == (50.0, 51.0, 32.0, 24.0, 64, 48, 0.01)
+    assert tf["camera_model"] == "OPENCV" and tf["frames"][0]["file_path"] == "../images/a.jpg"
+    # nerfstudio's OPENCV holds COLMAP's one-term SIMPLE_RADIAL: its k is k1
+    simple = Cameras("SIMPLE_RADIAL", 64, 48, (50.0, 32.0, 24.0, -0.02), c2w[None], ["a"])
+    colmap.write_transforms_json(tmp_path / "simple.json", simple, ["../images/a.jpg"])
+    tf = json.loads((tmp_path / "simple.json").read_text())
+    assert (tf["fl_x"], tf["fl_y"], tf["k1"], tf["k2"], tf["p1"], tf["p2"]) == (50.0, 50.0, -0.02, 0.0, 0.0, 0.0)
     m = np.asarray(tf["frames"][0]["transform_matrix"])
     # nerfstudio: OpenGL camera axes; a camera looks along -Z (its third column negated)
     np.testing.assert_allclose(-m[:3, 2], [1, 0, 0])
@@ -286,7 +303,7 @@ def test_sequential_pairs_cover_neighbours_and_close_loops():
 def test_option_parsing():
     assert stage.parse_options(["1:init_min_num_inliers=50", "sift_peak_threshold=0.004"]) == {
         "1": {"init_min_num_inliers": 50}, "all": {"sift_peak_threshold": 0.004}}
-    cfg = stage.PosesConfig(options={"2": {"init_min_tri_angle": 1.0}})
+    cfg = stage.PosesOptions(options={"2": {"init_min_tri_angle": 1.0}})
     assert stage.attempt_options(cfg, 0) == {}
     assert stage.attempt_options(cfg, 1)["init_min_tri_angle"] == 1.0
     assert stage.attempt_options(cfg, 9) == stage.RELAXATION[-1]

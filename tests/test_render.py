@@ -1,11 +1,14 @@
 """`rawtool render` on a tiny trained scene: statistics, EXR files, chunking, paths, video, errors."""
 
+import json
 
 import numpy as np
 import pytest
 
 from conftest import assert_one_line_error, make_scene, run_cli
 from nerf.views import render_image, resize_cameras
+from rawtool.cameras import Cameras
+from rawtool.io import images
 from rawtool.io.images import read_exr, read_image, video_encoder, write_exr
 from rawtool.stages import ingest, render
 from rawtool.stages.views import ground_truth, load_trained
@@ -31,6 +34,18 @@ def test_render_at_training_poses_reproduces_the_targets_statistics(rendered):
         assert attrs["space"] == "camera_raw" and np.allclose(attrs["raw_to_rgb"], views.raw_to_rgb)
     assert m["figures"]["frames"] == {"train": 7, "test": 1, "spiral": 6}
     assert m["figures"]["rays_per_s"] > 0
+
+
+def test_rendered_views_carry_the_true_cameras(rendered):
+    """True poses shipped: synth's cameras → poses_bounds.npy → poses/cameras.json → the views
+    (`rawtool.cameras.Cameras` → `to_nerf`) → the render's EXR attributes."""
+    scene, _ = rendered
+    truth = Cameras.from_synth_views(json.loads(scene.artifact("synth", "cameras").read_text())["views"])
+    for name in ("view_000", "view_003"):
+        kind = "test" if name == "view_000" else "train"
+        _, attrs = read_exr(scene.artifact("render", "camera", set=kind, frame=name))
+        np.testing.assert_allclose(np.asarray(attrs["c2w"]), truth.select([name]).c2w[0], atol=1e-5)
+        np.testing.assert_allclose(attrs["intrinsics"], truth.intrinsics, rtol=1e-6)
 
 
 def test_outputs_per_frame_and_linear_exr_is_colour_corrected(rendered):
@@ -98,7 +113,7 @@ def test_video_decision_follows_the_encoder(rendered, trained_scene, monkeypatch
     video = scene.artifact("render", "video", set="spiral")
     assert m["decisions"]["video"]["value"] == (video_encoder() or [None])[0]
     assert video.is_file() == (video_encoder() is not None)
-    monkeypatch.setattr(render, "video_encoder", lambda: None)
+    monkeypatch.setattr(images, "video_encoder", lambda: None)  # render imports it when it runs
     m2 = render.run(trained_scene, render.RenderOptions(paths=("auto",), frames=3, downscale=2), progress=False)
     assert m2["decisions"]["video"]["value"] is None and "PNG sequence" in m2["decisions"]["video"]["why"]
     assert not scene.artifact("render", "video", set="spiral").exists()
@@ -107,8 +122,13 @@ def test_video_decision_follows_the_encoder(rendered, trained_scene, monkeypatch
 
 
 def test_named_views_and_size(trained_scene):
-    m = render.run(trained_scene, render.RenderOptions(paths=(), views=("view_003",), size=(20, 16)), progress=False)
+    """`--view` alone renders only the named views (not the default sets besides)."""
+    r = run_cli("render", trained_scene.root, "--view", "view_003", "--size", 20, 16, "-q", "--json")
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.output)
     assert m["figures"]["frames"] == {"views": 1}
+    both = render.RenderOptions(paths=("test",), views=("view_003",))
+    assert both.frame_paths() == ("test", "views") and render.RenderOptions().frame_paths() == ("test", "auto")
     rgb, _ = read_exr(trained_scene.artifact("render", "camera", set="views", frame="view_003"))
     assert rgb.shape == (16, 20, 3)
     r = run_cli("render", trained_scene.root, "--view", "nope", "-q")

@@ -72,7 +72,7 @@ def test_one_shutter_speed_needs_no_exposure_scaling(tiny_scene):
 
 def test_binning_halves_the_size(tmp_path):
     scene = make_scene(tmp_path / "s", views=2, width=64, height=48)
-    m = ingest.run(scene, bin2x2=True, progress=False)
+    m = ingest.run(scene, ingest.IngestOptions(bin2x2=True), progress=False)
     bayer, _, _, _ = scene.load_ingest()
     assert bayer.shape == (2, 24, 32) and m["decisions"]["binning"]["value"] is True
 

@@ -1,4 +1,9 @@
-"""Tonemapping: sRGB curve vs colour-science, exact percentile vs numpy, HDR curves, quantising."""
+"""Tonemapping: sRGB curve vs colour-science, exact percentile vs numpy, HDR curves, quantising;
+numpy arrays in and out, and a DNG → PNG tonemap (and an ingest) that never imports torch."""
+
+import os
+import subprocess
+import sys
 
 import colour
 import numpy as np
@@ -6,15 +11,27 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from conftest import needs_compiler
+from conftest import make_scene, needs_compiler
+from rawtool.io.images import read_image
 from rawtool.raw.kernels import native_kernels
-from rawtool.raw.tonemap import exposure_white, log_curve, percentile, reinhard, srgb_encode, tonemap
+from rawtool.raw.tonemap import (exposure_white, linear_rgb, linear_rgb_array, log_curve, percentile, reinhard,
+                                 srgb_encode, tonemap)
 
 
 def test_srgb_matches_colour_science():
     z = np.concatenate([np.linspace(0, 0.01, 1001), np.linspace(0.01, 1, 10001)]).astype(np.float32)
     ours = srgb_encode(torch.from_numpy(z)).numpy()
     np.testing.assert_allclose(ours, colour.cctf_encoding(z.astype(np.float64), "sRGB"), atol=2e-7, rtol=1e-6)
+
+
+def test_srgb_of_numpy_arrays_is_numpy_and_equals_the_tensor_one():
+    z = np.linspace(-0.1, 1.2, 20001, dtype=np.float32)
+    for dtype in (np.float32, np.float64):
+        ours = srgb_encode(z.astype(dtype))
+        assert isinstance(ours, np.ndarray) and ours.dtype == dtype
+        np.testing.assert_allclose(ours, srgb_encode(torch.from_numpy(z.astype(dtype))).numpy(), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(srgb_encode(z[z >= 0]), colour.cctf_encoding(z[z >= 0].astype(np.float64), "sRGB"),
+                               atol=2e-7, rtol=1e-6)
 
 
 def test_srgb_branches_meet_at_the_threshold():
@@ -60,6 +77,25 @@ def test_tonemap_srgb_is_steps_7_to_9():
     out2, white2 = tonemap(torch.from_numpy(rgb), exposure=2.0, ev=1.0)
     assert white2 == 2.0
     np.testing.assert_allclose(out2.numpy(), colour.cctf_encoding(np.clip(rgb, 0, 1), "sRGB"), atol=1e-6)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_numpy_and_tensor_inputs_give_the_same_images(native):
+    if native:
+        needs_compiler()
+    rng = np.random.default_rng(7)
+    rgb = (rng.random((33, 17, 3)) * 2 - 0.1).astype(np.float32)
+    with native_kernels(native):
+        for bits in (8, 16):
+            a, wa = tonemap(rgb, bits=bits)
+            b, wb = tonemap(torch.from_numpy(rgb), bits=bits)
+            assert isinstance(a, np.ndarray) and wa == wb and np.array_equal(a, b)
+        planar = np.moveaxis(np.ascontiguousarray(np.moveaxis(rgb, -1, 0)), 0, -1)  # channels-first storage
+        assert percentile(planar, 97) == percentile(torch.from_numpy(rgb), 97) == float(np.percentile(rgb, 97))
+        a, _ = tonemap(planar, bits=8)
+        assert np.array_equal(a, tonemap(rgb, bits=8)[0])
+    m = rng.normal(size=(3, 3))
+    np.testing.assert_allclose(linear_rgb_array(rgb, None, m), linear_rgb(rgb, None, m).numpy(), rtol=1e-5, atol=1e-6)
 
 
 def test_exposure_of_a_black_image_is_an_error():
@@ -123,3 +159,52 @@ def test_native_codes_within_one_of_torch_on_every_code():
     assert np.abs(fast.astype(np.int64) - slow.astype(np.int64)).max() <= 1
     exact = np.floor(colour.cctf_encoding(z.astype(np.float64).clip(0, 1), "sRGB") * 65535 + 0.5)
     assert np.abs(fast.reshape(-1) - exact).max() <= 1
+
+
+# A DNG → PNG tonemap and an ingest in a fresh process: the C kernels, numpy, no torch.
+TORCH_FREE = """
+import sys
+from pathlib import Path
+from rawtool.raw import kernels
+from rawtool.scene import Scene
+from rawtool.stages import ingest, tonemap
+dng, out, scene = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
+info = tonemap.run_file(dng, out, tonemap.TonemapOptions())
+assert 'torch' not in sys.modules, 'tonemap imported torch'
+ingest.run(Scene(scene), progress=False)
+assert 'torch' not in sys.modules, 'ingest imported torch'
+print(kernels.describe(), info['exposure'])
+"""
+
+
+@pytest.fixture(scope="module")
+def two_view_scene(tmp_path_factory):
+    """`rawtool synth DIR --views 2 --width 64 --height 48`."""
+    return make_scene(tmp_path_factory.mktemp("torch_free") / "s", views=2, width=64, height=48)
+
+
+def test_tonemap_of_a_dng_and_ingest_never_import_torch(two_view_scene, tmp_path):
+    needs_compiler()
+    dng = two_view_scene.raw_files()[0]
+    env = {k: v for k, v in os.environ.items() if k != "RAWTOOL_NATIVE"}
+    done = subprocess.run([sys.executable, "-c", TORCH_FREE, str(dng), str(tmp_path / "x.png"),
+                           str(two_view_scene.root)], capture_output=True, text=True, timeout=120, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("C kernels "), done.stdout
+    assert read_image(tmp_path / "x.png").shape == (48, 64, 3)
+    assert (two_view_scene.stage_dir("ingest") / "manifest.json").is_file()
+
+
+def test_tonemap_of_a_dng_without_the_kernels_is_within_one_code(two_view_scene, tmp_path):
+    """The torch path (no compiler, RAWTOOL_NATIVE=0) gives the C path's PNG within one code value."""
+    needs_compiler()
+    from rawtool.stages import tonemap as stage
+
+    dng = two_view_scene.raw_files()[1]
+    opts = stage.TonemapOptions(bits=16)
+    fast = stage.run_file(dng, tmp_path / "c.png", opts)
+    with native_kernels(False):
+        slow = stage.run_file(dng, tmp_path / "torch.png", opts)
+    assert fast["exposure"] == pytest.approx(slow["exposure"], rel=1e-6)
+    a, b = (read_image(tmp_path / f) * 65535 for f in ("c.png", "torch.png"))
+    assert np.abs(np.rint(a) - np.rint(b)).max() <= 1

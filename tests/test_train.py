@@ -47,7 +47,8 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     held = [float(r["heldout_psnr"]) for r in rows if r["heldout_psnr"]]
     assert len(held) >= 2 and held[-1] > held[0] + 3  # learning between the evaluations
     assert posed.artifact("train", "checkpoint").is_file()
-    png, text = report.run(posed)
+    out = report.run(posed)
+    png, text = out["plot"], out["table"]
     assert Path(png).stat().st_size > 5000 and "held-out dB" in text
 
 

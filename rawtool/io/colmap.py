@@ -1,10 +1,9 @@
 """COLMAP through pycolmap (CPU SIFT), COLMAP models, and the LLFF / nerfstudio pose files.
 
-Conventions: poses leave this module as 4×4 camera-to-world matrices in OpenCV/COLMAP axes
-(+x right, +y down, +z forward; see `rawtool.geometry`). Intrinsics are a flat dict
-`{model, width, height, fx, fy, cx, cy, k1, k2, p1, p2}` in pixels of the images COLMAP read
-(zeros for distortion terms a model lacks). COLMAP image names are file names
-(`view_000.jpg`); everything keyed by view uses the stem (`view_000`).
+Conventions: cameras enter and leave this module as `rawtool.cameras.Cameras` (one COLMAP
+camera model and its parameters in COLMAP's order, 4×4 camera-to-world poses in OpenCV/COLMAP
+axes, +x right, +y down, +z forward), in pixels of the images COLMAP read. COLMAP image names
+are file names (`view_000.jpg`); everything keyed by view uses the stem (`view_000`).
 """
 
 from __future__ import annotations
@@ -17,19 +16,10 @@ import numpy as np
 import OpenImageIO as oiio
 import pycolmap
 
+from rawtool.cameras import CAMERA_MODELS, Cameras  # noqa: F401  (CAMERA_MODELS: the models `poses` offers)
 from rawtool.errors import RawtoolError
 from rawtool.geometry import c2w_to_llff, c2w_to_opengl, llff_to_c2w
 from rawtool.scene import atomic_path
-
-# Models with one shared intrinsics set that the exports below can express.
-CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-_PARAM_NAMES = {  # COLMAP's parameter order per model → our intrinsics keys
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "PINHOLE": ("fx", "fy", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-}
 
 # The options a mapping attempt may set: our name → (options object, attribute).
 # "pipeline" is IncrementalPipelineOptions, "mapper" its .mapper, "sift" the extraction's .sift.
@@ -199,27 +189,13 @@ def read_model(path: Path) -> pycolmap.Reconstruction:
     try:
         return pycolmap.Reconstruction(path)
     except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on corrupt files
-        raise RawtoolError(f"{path}: unreadable COLMAP model ({e}); rerun `rawtool poses --force`")
+        raise RawtoolError(f"{path}: unreadable COLMAP model ({e}); rerun `rawtool poses --force`") from e
 
 
 def write_model(reconstruction: pycolmap.Reconstruction, path: Path) -> None:
     """Write a model as COLMAP binary files into `path` (a `sparse/0`-style folder)."""
     Path(path).mkdir(parents=True, exist_ok=True)
     reconstruction.write_binary(str(path))
-
-
-def intrinsics(camera: pycolmap.Camera) -> dict:
-    """Our intrinsics dict of a COLMAP camera (one of CAMERA_MODELS)."""
-    model = camera.model_name
-    if model not in _PARAM_NAMES:
-        raise RawtoolError(f"camera model {model} is not supported; use one of {', '.join(CAMERA_MODELS)}")
-    values = dict(zip(_PARAM_NAMES[model], map(float, camera.params)))
-    if "f" in values:
-        values["fx"] = values["fy"] = values.pop("f")
-    out = {"model": model, "width": int(camera.width), "height": int(camera.height)}
-    for key in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"):
-        out[key] = values.get(key, 0.0)
-    return out
 
 
 def model_poses(reconstruction: pycolmap.Reconstruction) -> dict[str, np.ndarray]:
@@ -234,11 +210,34 @@ def model_poses(reconstruction: pycolmap.Reconstruction) -> dict[str, np.ndarray
     return out
 
 
-def model_camera(reconstruction: pycolmap.Reconstruction) -> dict:
-    """The intrinsics of a model's one camera (the first, when a shipped model has several)."""
+def model_cameras(reconstruction: pycolmap.Reconstruction) -> Cameras:
+    """The registered images of a model as `Cameras` of its one camera (the first, when a
+    shipped model has several), views named by image stem, in name order."""
     if reconstruction.num_cameras() == 0:
         raise RawtoolError("COLMAP model has no camera")
-    return intrinsics(reconstruction.cameras[min(reconstruction.cameras)])
+    camera = reconstruction.cameras[min(reconstruction.cameras)]
+    poses = {Path(n).stem: m for n, m in model_poses(reconstruction).items()}
+    names = sorted(poses)
+    return Cameras(camera.model_name, camera.width, camera.height, tuple(camera.params),
+                   np.stack([poses[n] for n in names]) if names else np.zeros((0, 4, 4)), names)
+
+
+def model_camera(reconstruction: pycolmap.Reconstruction) -> dict:
+    """The cameras.json `camera` dict of a model's camera (`Cameras.camera_json`)."""
+    return model_cameras(reconstruction).camera_json()
+
+
+def model_from_cameras(cameras: Cameras, image_names=None) -> pycolmap.Reconstruction:
+    """A COLMAP model (no 3D points) of the cameras: camera 1, image i + 1 named
+    `image_names[i]` (default: the view names) with its pose."""
+    names = list(image_names) if image_names is not None else list(cameras.names)
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model=cameras.model, width=cameras.width, height=cameras.height,
+                                                    params=list(cameras.params), camera_id=1))
+    for i, (name, c2w) in enumerate(zip(names, cameras.c2w)):
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=i + 1),
+                                         pycolmap.Rigid3d(np.linalg.inv(c2w)[:3]))
+    return rec
 
 
 def observed_points(reconstruction: pycolmap.Reconstruction) -> dict[str, dict[str, np.ndarray]]:
@@ -261,41 +260,50 @@ def observed_points(reconstruction: pycolmap.Reconstruction) -> dict[str, dict[s
 
 # -- LLFF and nerfstudio files --------------------------------------------------------------------------
 
-def write_poses_bounds(path: Path, c2w: np.ndarray, near_far: np.ndarray, height: int, width: int,
-                       focal: float) -> None:
-    """LLFF `poses_bounds.npy`: N×17 rows (3×5 `[R | t | hwf]` flattened row-major, rotation
-    columns [down, right, backwards], then near, far). Rows must come sorted by image name."""
-    blocks = c2w_to_llff(c2w, height, width, focal)
+def write_poses_bounds(path: Path, cameras: Cameras, near_far: np.ndarray) -> None:
+    """LLFF `poses_bounds.npy` of the cameras: N×17 rows (3×5 `[R | t | hwf]` flattened
+    row-major, rotation columns [down, right, backwards], hwf the image height, width and fx;
+    then near, far). LLFF has no principal point, fy or distortion terms. Rows must come sorted
+    by image name."""
+    blocks = c2w_to_llff(cameras.c2w, cameras.height, cameras.width, cameras.fx)
     rows = np.concatenate([blocks.reshape(len(blocks), 15), np.asarray(near_far, dtype=np.float64)], axis=1)
     with atomic_path(Path(path)) as tmp:
         with open(tmp, "wb") as f:
             np.save(f, rows)
 
 
-def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(c2w N×4×4 in OpenCV axes, hwf N×3, near_far N×2) of an LLFF `poses_bounds.npy`."""
+def read_poses_bounds(path: Path) -> tuple[Cameras, np.ndarray]:
+    """(cameras, near_far N×2) of an LLFF `poses_bounds.npy`: a PINHOLE camera of the first
+    row's hwf (as LLFF's loader: focal f, principal point at the image centre), views named by
+    row index ("0", "1", …: LLFF rows follow sorted image names, which the file does not hold)."""
     try:
         rows = np.load(path)
     except (OSError, ValueError) as e:
-        raise RawtoolError(f"{path}: unreadable ({e})")
-    if rows.ndim != 2 or rows.shape[1] != 17:
+        raise RawtoolError(f"{path}: unreadable ({e})") from e
+    if rows.ndim != 2 or rows.shape[1] != 17 or len(rows) == 0:
         raise RawtoolError(f"{path}: expected N×17 LLFF rows, got shape {rows.shape}")
     c2w, hwf = llff_to_c2w(rows[:, :15])
-    return c2w, hwf, rows[:, 15:17].copy()
+    h, w, f = (float(x) for x in hwf[0])
+    cameras = Cameras("PINHOLE", int(round(w)), int(round(h)), (f, f, w / 2, h / 2), c2w,
+                      [str(i) for i in range(len(rows))])
+    return cameras, rows[:, 15:17].copy()
 
 
-def write_transforms_json(path: Path, camera: dict, frames: list[tuple[str, np.ndarray]],
-                          extra: dict | None = None) -> None:
-    """nerfstudio `transforms.json`: shared intrinsics (`fl_x, fl_y, cx, cy, w, h, k1, k2, p1,
-    p2`, camera_model OPENCV) and per frame `file_path` (relative to the file's folder) and a 4×4
-    `transform_matrix`, camera-to-world in OpenGL axes (+X right, +Y up, +Z back)."""
+def write_transforms_json(path: Path, cameras: Cameras, file_paths: list[str], extra: dict | None = None) -> None:
+    """nerfstudio `transforms.json` of the cameras: shared intrinsics (`fl_x, fl_y, cx, cy, w,
+    h, k1, k2, p1, p2`, camera_model OPENCV, which holds every model of CAMERA_MODELS) and per
+    view `file_path` (relative to the file's folder) and a 4×4 `transform_matrix`,
+    camera-to-world in OpenGL axes (+X right, +Y up, +Z back)."""
+    if len(file_paths) != len(cameras):
+        raise ValueError(f"{len(cameras)} cameras but {len(file_paths)} file paths")
+    k1, k2, p1, p2 = cameras.distortion
     obj = {
         "camera_model": "OPENCV",
-        "fl_x": camera["fx"], "fl_y": camera["fy"], "cx": camera["cx"], "cy": camera["cy"],
-        "w": camera["width"], "h": camera["height"],
-        "k1": camera["k1"], "k2": camera["k2"], "p1": camera["p1"], "p2": camera["p2"],
+        "fl_x": cameras.fx, "fl_y": cameras.fy, "cx": cameras.cx, "cy": cameras.cy,
+        "w": cameras.width, "h": cameras.height, "k1": k1, "k2": k2, "p1": p1, "p2": p2,
         **(extra or {}),
-        "frames": [{"file_path": fp, "transform_matrix": c2w_to_opengl(m).tolist()} for fp, m in frames],
+        "frames": [{"file_path": fp, "transform_matrix": c2w_to_opengl(m).tolist()}
+                   for fp, m in zip(file_paths, cameras.c2w)],
     }
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(obj, indent=2) + "\n")

@@ -7,7 +7,6 @@ Metrics take display images in [0, 1]. Raw images are camera RGB (H×W×3) or Ba
 """
 
 import numpy as np
-from skimage.metrics import structural_similarity
 
 from rawtool.raw.cfa import demosaic_bilinear, mosaic
 from rawtool.raw.tonemap import exposure_white, linear_rgb, tonemap
@@ -70,6 +69,8 @@ def psnr(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
 def ssim(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Structural similarity of two H×W×3 display images (scikit-image, Gaussian window, σ = 1.5),
     the SSIM map's mean over `mask` (H×W bool) when given."""
+    from skimage.metrics import structural_similarity  # scipy.ndimage: 0.3 s to import, for SSIM only
+
     value, full = structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
                                         channel_axis=-1, gaussian_weights=True, sigma=1.5,
                                         use_sample_covariance=False, full=True)

@@ -3,10 +3,13 @@
 Conventions: a Bayer mosaic is an H×W float32 array; a CFA pattern is a 2×2 int array of
 channel indices (0 = R, 1 = G, 2 = B) giving the colour of pixel (y, x) as
 `pattern[y % 2, x % 2]`, relative to the first visible pixel. Images are H×W×3.
+
+Everything here but `demosaic_bilinear` (which returns a torch tensor) needs numpy only;
+`demosaic_bilinear_array` is the same demosaic in numpy, and imports torch only where the C
+kernels are unavailable (their fallback is the torch implementation).
 """
 
 import numpy as np
-import torch
 
 from rawtool.raw import kernels
 
@@ -79,12 +82,12 @@ def bilinear_weights(pattern, matrix=None) -> np.ndarray:
     return table.astype(np.float32)
 
 
-def _demosaic_native(x: torch.Tensor, pattern, matrix, levels):
-    """`demosaic_bilinear` by the C kernel (H×W×3, contiguous); None where it is unavailable."""
+def _demosaic_native(x: np.ndarray, pattern, matrix, levels) -> np.ndarray | None:
+    """`demosaic_bilinear` of a 2-D array by the C kernel (H×W×3 float32, contiguous); None
+    where it is unavailable."""
     lib = kernels.library()
     if lib is None:
         return None
-    x = x.numpy()
     if x.dtype not in (np.uint16, np.float32):
         x = x.astype(np.float32)
     if x.strides[1] != x.itemsize or x.strides[0] % x.itemsize:
@@ -104,10 +107,24 @@ def _demosaic_native(x: torch.Tensor, pattern, matrix, levels):
                           int(y0), int(y1), ptr(out), ptr(scratch))
 
     kernels.in_bands(band, 0, h)
-    return torch.from_numpy(out)
+    return out
 
 
-def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None) -> torch.Tensor:
+def demosaic_bilinear_array(mosaic, pattern, matrix=None, levels=None) -> np.ndarray:
+    """`demosaic_bilinear` as a numpy H×W×3 float32 array: the C kernel's (contiguous) where it
+    is available, without torch; else the torch implementation's (torch imported then).
+    A torch tensor `mosaic` goes through `demosaic_bilinear` (any device; the result on CPU)."""
+    if kernels.is_tensor(mosaic):
+        return demosaic_bilinear(mosaic, pattern, matrix, levels).cpu().numpy()
+    x = np.asarray(mosaic)
+    if x.ndim == 2:
+        out = _demosaic_native(x, pattern, matrix, levels)
+        if out is not None:
+            return out
+    return _demosaic_torch(x, pattern, matrix, levels).numpy()
+
+
+def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None):
     """Bilinear demosaic (supplement §4.3 step 4) of an H×W mosaic for any 2×2 pattern.
 
     Measured values are kept; a missing value is the mean of the in-bounds neighbours of
@@ -116,14 +133,27 @@ def demosaic_bilinear(mosaic, pattern, matrix=None, levels=None) -> torch.Tensor
     pixel on the fly (`rgb = matrix @ camera_rgb`: steps 5-6 fused, saving a pass).
     `levels` = (black, white), when given, normalises raw digital numbers on the fly (eq. 22
     per CFA position, `black` a 2×2 array), saving another.
-    Returns an H×W×3 float32 tensor. On CPU one pass of the C kernel (`kernels.c`), or, where
-    it is unavailable, the torch polyphase implementation below (a view of planar storage).
+    Returns an H×W×3 float32 torch tensor (`demosaic_bilinear_array`: numpy, without torch).
+    On CPU one pass of the C kernel (`kernels.c`), or, where it is unavailable, the torch
+    polyphase implementation `_demosaic_torch` (a view of planar storage).
     """
-    x = torch.as_tensor(mosaic)
-    if x.device.type == "cpu" and x.ndim == 2:
-        out = _demosaic_native(x, pattern, matrix, levels)
+    import torch
+
+    tensor = kernels.is_tensor(mosaic)
+    x = mosaic if tensor else np.asarray(mosaic)
+    if x.ndim == 2 and (not tensor or x.device.type == "cpu"):
+        out = _demosaic_native(x.numpy() if tensor else x, pattern, matrix, levels)
         if out is not None:
-            return out
+            return torch.from_numpy(out)
+    return _demosaic_torch(x, pattern, matrix, levels)
+
+
+def _demosaic_torch(mosaic, pattern, matrix=None, levels=None):
+    """`demosaic_bilinear` in torch (the fallback without the C kernels; any device of a
+    tensor `mosaic`): polyphase planes, a view of planar storage."""
+    import torch
+
+    x = torch.as_tensor(mosaic)
     h, w = x.shape
     ny, nx = (h + 1) // 2, (w + 1) // 2
     pattern = np.asarray(pattern)

@@ -3,9 +3,12 @@
 Built on first use with the system's C compiler (`$CC`, else `cc`) into a cache folder
 (`$RAWTOOL_CACHE_DIR`, else `$XDG_CACHE_HOME/rawtool` or `~/.cache/rawtool`), keyed by the
 source, the compiler and the flags, and loaded with ctypes in about a millisecond afterwards.
-Each call splits its rows over `torch.get_num_threads()` Python threads (ctypes releases the
-GIL). Where no compiler works, `library()` is None and callers take their torch path;
+Each call splits its rows over `num_threads()` Python threads (ctypes releases the GIL).
+Where no compiler works, `library()` is None and callers take their torch path;
 `RAWTOOL_NATIVE=0` (or `native_kernels(False)`) forces that path.
+
+This module and the C paths of its callers need numpy only: a process that tonemaps or
+ingests DNGs with the kernels never imports torch (1.5 s of a 12 MP tonemap's start-up).
 """
 
 import contextlib
@@ -20,11 +23,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import torch
 
 SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ("-O3", "-std=c99", "-shared", "-fPIC")
 _state = {"enabled": True, "library": None, "error": None, "pools": {}}
+_threads = {"count": None}  # set by `set_num_threads`
 
 _P, _I, _F, _D = ctypes.c_void_p, ctypes.c_int, ctypes.c_float, ctypes.c_ssize_t
 SIGNATURES = {
@@ -102,9 +105,39 @@ def native_kernels(enabled: bool = True):
         _state["enabled"] = previous
 
 
+def _env_count(name: str) -> int | None:
+    """A positive integer environment variable (OpenMP's `OMP_NUM_THREADS` may list one
+    count per nesting level, "4,2": the first), else None."""
+    value = os.environ.get(name, "").split(",")[0].strip()
+    return int(value) if value.isdigit() and int(value) > 0 else None
+
+
+def num_threads() -> int:
+    """How many threads the kernels split a call over, the first of: `set_num_threads(n)`;
+    `$RAWTOOL_THREADS`; torch's `torch.get_num_threads()` where torch is already loaded (a
+    training or benchmark process, which sets it; torch is never imported for this);
+    `$OMP_NUM_THREADS`; the CPUs this process may run on (`os.sched_getaffinity`, else
+    `os.cpu_count()`). The results never depend on it (only the speed)."""
+    count = _threads["count"] or _env_count("RAWTOOL_THREADS")
+    if count is None and "torch" in sys.modules:
+        count = sys.modules["torch"].get_num_threads()
+    if count is None:
+        count = _env_count("OMP_NUM_THREADS")
+    if count is None:
+        count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, int(count or 1))
+
+
+def set_num_threads(count: int | None) -> int | None:
+    """Fix the kernels' thread count for this process (None: back to `num_threads()`'s
+    defaults); returns the previous setting."""
+    previous, _threads["count"] = _threads["count"], None if count is None else max(1, int(count))
+    return previous
+
+
 def in_bands(fn, start: int, stop: int) -> list:
     """`fn(a, b)` over [start, stop) split into one band per thread, run in parallel; the results."""
-    n = max(1, min(torch.get_num_threads(), stop - start))
+    n = max(1, min(num_threads(), stop - start))
     edges = np.linspace(start, stop, n + 1).astype(int)
     if n == 1:
         return [fn(start, stop)]
@@ -114,6 +147,12 @@ def in_bands(fn, start: int, stop: int) -> list:
 
 if hasattr(os, "register_at_fork"):  # a forked child has none of the pools' threads
     os.register_at_fork(after_in_child=_state["pools"].clear)
+
+
+def is_tensor(x) -> bool:
+    """Whether `x` is a torch tensor, without importing torch (none exists before it loads)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
 
 
 def pointer(a: np.ndarray) -> int:

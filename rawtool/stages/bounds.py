@@ -21,15 +21,18 @@ LLFF `poses_bounds.npy`.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from rawtool.cameras import Cameras
+from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.geometry import camera_depths, depth_bounds, detect_layout, normalisation
 from rawtool.io import colmap
-from rawtool.scene import STAGES, Scene, StageWriter, write_json_atomic
+from rawtool.scene import Scene, StageWriter, manifests_input, write_json_atomic
 
 DEFAULT_PERCENTILES = (0.1, 99.9)
 TIGHT_PERCENTILES = (1.0, 99.0)
@@ -40,27 +43,39 @@ MIN_TAIL = 3  # points at or beyond each bound (see geometry.depth_bounds)
 
 
 @dataclass
-class BoundsConfig:
+class BoundsOptions(Options):
     """Options of `rawtool bounds`."""
 
-    percentiles: tuple | None = None  # (low, high); None: 0.1/99.9, or 1/99 with tighten
-    near: float | None = None
-    far: float | None = None
-    tighten: bool = False
-    max_error: float = 2.0  # px, in the images SIFT ran on (poses' feature size)
-    min_track_length: int = 3
-    layout: str = "auto"  # auto | forward | 360
+    percentiles: tuple[float, float] | None = option(
+        None, "Per-image near/far percentiles of the point depths [default: 0.1 99.9, as LLFF; 1 99 with --tighten].",
+        min=0, max=100, metavar="LOW HIGH")
+    near: float | None = option(None, "Override the scene's near bound (scene units of poses/cameras.json).",
+                                min=0, min_open=True)
+    far: float | None = option(None, "Override the scene's far bound.", min=0, min_open=True)
+    tighten: bool = option(False, "Tighter bounds: 1st/99th percentiles and no 0.9 near margin (COLMAP's bounds "
+                           "are often too wide, supplement).")
+    max_error: float = option(2.0, "Keep points with reprojection error up to this many pixels (at the SIFT "
+                              "image size).", min=0, min_open=True)
+    min_track_length: int = option(3, "Keep points seen in at least this many images.", min=1)
+    layout: str = option("auto", "Training normalisation: forward-facing (NDC) or 360° (contracted); auto "
+                         "detects it from the cameras.", choices=("auto", "forward", "360"))
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.percentiles is not None and not self.percentiles[0] < self.percentiles[1]:
+            raise RawtoolError(f"--percentiles {self.percentiles[0]:g} {self.percentiles[1]:g}: need LOW < HIGH")
+        if self.near is not None and self.far is not None and self.far <= self.near:
+            raise RawtoolError(f"--far {self.far:g} must exceed --near {self.near:g}")
 
 
-def _check_config(cfg: BoundsConfig) -> None:
-    if cfg.layout not in ("auto", "forward", "360"):
-        raise RawtoolError(f"layout {cfg.layout!r}: choose auto, forward or 360")
-    if cfg.percentiles is not None and not 0 <= cfg.percentiles[0] < cfg.percentiles[1] <= 100:
-        raise RawtoolError(f"--percentiles {cfg.percentiles[0]:g} {cfg.percentiles[1]:g}: need 0 ≤ LOW < HIGH ≤ 100")
-    if cfg.near is not None and cfg.near <= 0:
-        raise RawtoolError("--near must be positive")
-    if cfg.near is not None and cfg.far is not None and cfg.far <= cfg.near:
-        raise RawtoolError(f"--far {cfg.far:g} must exceed --near {cfg.near:g}")
+@dataclass
+class BoundsOutput(Record):
+    """What `bounds` hands on: the scene's near/far and its training space."""
+
+    stage: ClassVar[str] = "bounds"
+    near: float
+    far: float
+    layout: str  # "forward" (NDC) | "360" (contracted)
 
 
 def image_bounds(c2w: np.ndarray, observed: dict, low: float, high: float, max_error_px: float,
@@ -84,22 +99,21 @@ def _truth_ranges(scene: Scene) -> dict | None:
     return {v["name"]: v["depth_range"] for v in json.loads(path.read_text())["views"]}
 
 
-def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
-    """Compute the bounds and normalisation of a posed scene; returns the manifest."""
-    cfg = cfg or BoundsConfig()
-    _check_config(cfg)
+def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
+    """Near/far bounds per image and for SCENE, and its training normalisation; returns the manifest."""
+    cfg = cfg or BoundsOptions()
     scene.require("poses")
     cams = json.loads(scene.artifact("poses", "cameras").read_text())
     views = cams["views"]
     if not views:
         raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: no registered views; rerun `rawtool poses`")
-    names = [v["name"] for v in views]
-    c2w = np.stack([np.asarray(v["c2w"], dtype=np.float64) for v in views])
+    cameras = Cameras.from_json(cams, scene.artifact("poses", "cameras"))
+    names, c2w = list(cameras.names), cameras.c2w
     low, high = cfg.percentiles or (TIGHT_PERCENTILES if cfg.tighten else DEFAULT_PERCENTILES)
     margin, far_margin = (1.0, 1.0) if cfg.tighten else (NEAR_MARGIN, FAR_MARGIN)
 
-    with StageWriter(scene, "bounds", asdict(cfg)) as w:
-        w.record_inputs(STAGES["bounds"].inputs(scene))
+    with StageWriter(scene, "bounds", cfg.config()) as w:
+        w.record_inputs(STAGE.inputs(scene))
         per_view = {}
         if cams["model"] is not None:
             model_path = scene.root / cams["model"]
@@ -166,7 +180,7 @@ def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
         if truth is not None and "truth_alignment" in cams:
             w.figures.update(_against_truth(per_view, truth, cams["truth_alignment"]["scale"], near, far))
         if scene.poses_bounds.is_file() and cams["source"] != "poses_bounds.npy":
-            _, _, shipped = colmap.read_poses_bounds(scene.poses_bounds)
+            _, shipped = colmap.read_poses_bounds(scene.poses_bounds)
             w.figures.update({"shipped_near": float(shipped[:, 0].min()), "shipped_far": float(shipped[:, 1].max())})
         write_json_atomic(w.path("bounds"), {
             "convention": "z-depths along each camera's viewing axis, in the units of poses/cameras.json",
@@ -174,24 +188,22 @@ def run(scene: Scene, cfg: BoundsConfig | None = None) -> dict:
             "views": [{"name": n, **per_view[n]} for n in names],
             "normalisation": norm,
         })
-        _write_llff(w, scene, cams, names, c2w, per_view, near, far, cfg)
-        return w.commit()
+        _write_llff(w, cams, cameras, per_view, near, far, cfg)
+        return w.commit(BoundsOutput(near, far, layout))
 
 
-def _write_llff(w: StageWriter, scene: Scene, cams: dict, names, c2w, per_view, near, far, cfg) -> None:
-    camera = cams["camera"]
+def _write_llff(w: StageWriter, cams: dict, cameras: Cameras, per_view, near, far, cfg) -> None:
     if cams["source"] == "poses_bounds.npy" and cfg.near is None and cfg.far is None:
         w.decide("poses_bounds", "left out", "the scene ships poses_bounds.npy and these bounds are its own")
         return
     rows = np.array([[per_view[n]["near"] if per_view[n]["near"] is not None else near,
-                      per_view[n]["far"] if per_view[n]["far"] is not None else far] for n in names])
-    colmap.write_poses_bounds(w.path("poses_bounds"), c2w, rows, camera["height"], camera["width"], camera["fx"])
-    distortion = [camera[k] for k in ("k1", "k2", "p1", "p2")]
-    w.decide("poses_bounds", "written", f"LLFF rows for {len(names)} views sorted by name, hwf "
-             f"{camera['height']}×{camera['width']}, focal {camera['fx']:.2f} px"
-             + ("" if camera["fx"] == camera["fy"] else f" (fx; fy {camera['fy']:.2f} px)")
-             + ("" if not any(distortion) else
-                f"; LLFF stores no distortion (this {camera['model']} camera has k1={camera['k1']:.3g}): "
+                      per_view[n]["far"] if per_view[n]["far"] is not None else far] for n in cameras.names])
+    colmap.write_poses_bounds(w.path("poses_bounds"), cameras, rows)
+    w.decide("poses_bounds", "written", f"LLFF rows for {len(cameras)} views sorted by name, hwf "
+             f"{cameras.height}×{cameras.width}, focal {cameras.fx:.2f} px"
+             + ("" if cameras.fx == cameras.fy else f" (fx; fy {cameras.fy:.2f} px)")
+             + ("" if not any(cameras.distortion) else
+                f"; LLFF stores no distortion (this {cameras.model} camera has k1={cameras.distortion[0]:.3g}): "
                 "undistort the images for LLFF loaders, or use transforms.json"))
 
 
@@ -214,3 +226,7 @@ def _against_truth(per_view: dict, truth: dict, scale: float, near: float, far: 
         "views_enclosing_truth": float(np.mean(enclosed)),
         "view_near_rel_error": float(np.mean(near_err)), "view_far_rel_error": float(np.mean(far_err)),
     }
+
+
+STAGE = Stage("bounds", "near/far per image and scene, scene normalisation", BoundsOptions, run,
+              inputs=manifests_input("poses"), upstream=("poses",), progress=False)

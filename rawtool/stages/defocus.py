@@ -21,48 +21,48 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from nerf.mpi import bake_model_mpi, defocus, focus_index, plane_depths, plane_weights
-from nerf.rays import average_pose, make_cameras
-from nerf.views import resize_cameras
+from rawtool.declare import Stage, option
 from rawtool.errors import RawtoolError
-from rawtool.io.images import video_encoder, write_exr, write_mp4, write_png
-from rawtool.progress import progress as progress_bar
-from rawtool.raw.tonemap import tonemap
-from rawtool.scene import MANIFEST, Scene, StageWriter, sha256_file
-from rawtool.stages.render import output_size
-from rawtool.stages.views import load_trained
+from rawtool.scene import Scene, StageWriter, manifests_input, sha256_file
+from rawtool.stages.render import PictureOptions, output_size
 
 # The share of the image (per side) around its centre whose median depth is the default focus.
 CENTRE_WINDOW = 0.2
 
 
 @dataclass
-class DefocusOptions:
-    """Options of `rawtool defocus`."""
+class DefocusOptions(PictureOptions):
+    """Options of `rawtool defocus` (after the shared picture options)."""
 
-    planes: int = 32
-    samples_per_plane: int = 4
-    focus_plane: float | None = None
-    focus_depth: float | None = None
-    aperture: float = 0.5
-    shift: tuple = (0.0, 0.0)
-    focus_pull: int = 0
-    size: tuple | None = None
-    downscale: float = 1.0
-    exposure: float | None = None
-    ev: float = 0.0
-    fps: float = 24.0
-    chunk: int = 4096
-    device: str = "cpu"
+    planes: int = option(32, "MPI planes, linear in disparity between the bounds.", min=2)
+    samples_per_plane: int = option(4, "Density samples per plane's slab when baking the MPI.", min=1)
+    focus_plane: float | None = option(None, "Focus on this plane index (0 = farthest; fractional allowed).", min=0)
+    focus_depth: float | None = option(None, "Focus at this depth (scene units) [default: median depth of the "
+                                       "image centre].", min=0, min_open=True)
+    aperture: float = option(0.5, "Δr: blur radius in pixels per plane of distance from the focus plane (0: all "
+                             "in focus).", min=0)
+    shift: tuple[float, float] = option((0.0, 0.0), "Δd: lateral camera shift in pixels per plane index.",
+                                        metavar="DX DY")
+    focus_pull: int = option(0, "Also render this many frames with the focus swept from far to near (+ MP4).", min=0)
+    chunk: int = option(4096, "Rays per chunk when baking (bounds the memory).", min=1)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.focus_plane is not None and self.focus_depth is not None:
+            raise RawtoolError("--focus-plane and --focus-depth: give one of them")
 
 
-def default_focus(alpha: torch.Tensor) -> float:
-    """The median over the image's central window of each pixel's expected plane index."""
+def default_focus(alpha) -> float:
+    """The median over the image's central window of each pixel's expected plane index (alpha:
+    planes × H × W tensor)."""
+    import torch
+
+    from nerf.mpi import plane_weights
+
     n, h, w = alpha.shape
     weights = plane_weights(alpha)
     index = (weights * torch.arange(n, dtype=torch.float32)[:, None, None]).sum(0) / weights.sum(0).clamp_min(1e-6)
@@ -72,6 +72,8 @@ def default_focus(alpha: torch.Tensor) -> float:
 
 def load_cached_mpi(path, key: str):
     """(colour, alpha) of a cached MPI whose key is `key`, else None."""
+    import torch
+
     if not path.is_file():
         return None
     try:
@@ -83,16 +85,25 @@ def load_cached_mpi(path, key: str):
         return None
 
 
-def run(scene: Scene, opts: DefocusOptions, progress: bool = True) -> dict:
-    """Bake (or reuse) the MPI and render the defocused image(s); returns the manifest."""
+def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True) -> dict:
+    """Synthetic defocus of SCENE (supplement §7): bake a multiplane image once, then Algorithm 1."""
+    import torch
+
+    from nerf.mpi import bake_model_mpi, defocus, focus_index, plane_depths
+    from nerf.poses import average_pose
+    from nerf.rays import make_cameras
+    from nerf.views import resize_cameras
+    from rawtool.io.images import video_encoder, write_exr, write_mp4, write_png
+    from rawtool.progress import progress as progress_bar
+    from rawtool.raw.tonemap import tonemap
+    from rawtool.stages.views import check_device, load_trained
+
+    opts = opts or DefocusOptions()
+    check_device(opts.device)
     views, trained = load_trained(scene)
     if trained.mode != "raw":
         raise RawtoolError(f"{scene.stage_dir('train')}: an LDR-baseline model has no HDR colour to defocus; "
                            f"train RawNeRF (`rawtool train {scene.root}`)")
-    if opts.planes < 2 or opts.samples_per_plane < 1:
-        raise RawtoolError("--planes must be ≥ 2 and --samples-per-plane ≥ 1")
-    if opts.focus_plane is not None and opts.focus_depth is not None:
-        raise RawtoolError("--focus-plane and --focus-depth: give one of them")
     width, height = output_size(views.cameras.width, views.cameras.height, opts.size, opts.downscale)
     reference = average_pose(views.cameras.c2w)
     cams = resize_cameras(make_cameras(reference[None], views.cameras.intrinsics[:1], views.cameras.width,
@@ -103,9 +114,8 @@ def run(scene: Scene, opts: DefocusOptions, progress: bool = True) -> dict:
                       "near": near, "far": far, "pose": reference.tolist()}, sort_keys=True)
     white = opts.exposure if opts.exposure is not None else views.display_white(trained.train[0])
     raw_to_rgb = views.raw_to_rgb
-    config = {**asdict(opts), "shift": list(opts.shift), "size": list(opts.size) if opts.size else None}
-    with StageWriter(scene, "defocus", config) as wr:
-        wr.record_inputs([scene.stage_dir("train") / MANIFEST])
+    with StageWriter(scene, "defocus", opts.config()) as wr:
+        wr.record_inputs(STAGE.inputs(scene))
         cached_path = scene.artifact("defocus", "mpi")
         cached = load_cached_mpi(cached_path, key)
         t0 = time.perf_counter()
@@ -172,3 +182,7 @@ def run(scene: Scene, opts: DefocusOptions, progress: bool = True) -> dict:
                            "max_blur_radius": opts.aperture * max(i_focus, n - 1 - i_focus),
                            "pull_frames": len(frames)})
         return wr.commit()
+
+
+STAGE = Stage("defocus", "synthetic defocus from a multiplane image (supplement §7)", DefocusOptions, run,
+              inputs=manifests_input("train"), upstream=("train",))

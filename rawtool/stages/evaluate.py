@@ -24,36 +24,63 @@ noisy input | LDR baseline | RawNeRF | ground truth | error map of RawNeRF.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from nerf.views import render_image
+from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.io.images import read_exr, read_image
 from rawtool.raw.align import align_raw, align_srgb, in_display_range, psnr, raw_to_display, ssim, truth_white
 from rawtool.raw.levels import normalise
-from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, write_json_atomic
-from rawtool.stages.views import PosedViews, ground_truth, load_trained, trained_run
+from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, manifests_input, write_json_atomic
+
+if TYPE_CHECKING:
+    from rawtool.stages.views import PosedViews
 
 METHODS = ("noisy_input", "ldr_baseline", "rawnerf")
 LABELS = {"noisy_input": "noisy input", "ldr_baseline": "LDR baseline", "rawnerf": "RawNeRF"}
 
 
+def view_files(values, flag: str) -> dict:
+    """{view: file} from repeated VIEW=FILE values."""
+    out = {}
+    for v in values:
+        view, sep, path = v.partition("=")
+        if not sep or not view or not path:
+            raise RawtoolError(f"{flag} {v!r}: expected VIEW=FILE, e.g. view_000=clean.dng")
+        out[view] = Path(path)
+    return out
+
+
 @dataclass
-class EvalOptions:
+class EvalOptions(Options):
     """Options of `rawtool eval`."""
 
-    views: list = field(default_factory=list)  # default: the training run's held-out views
-    truth: dict = field(default_factory=dict)  # view → clean DNG / EXR file
-    mask: dict = field(default_factory=dict)  # view → foreground mask PNG
-    crop: int = 16
-    percentile: float = 97.0
-    error_max: float = 0.2
-    chunk: int = 8192
-    device: str = "cpu"
+    views: tuple[str, ...] = option((), "Evaluate this view (repeatable) [default: the held-out views].",
+                                    flags=("--view",))
+    truth: dict = option({}, "Clean ground truth of a view: a DNG or a camera-RGB EXR (repeatable) [default: "
+                         "synth's clean views].", metavar="VIEW=FILE", parse=lambda v: view_files(v, "--truth"))
+    mask: dict = option({}, "Foreground mask of a view (non-zero = foreground) for the masked metrics "
+                        "(repeatable).", metavar="VIEW=PNG", parse=lambda v: view_files(v, "--mask"))
+    crop: int = option(16, "Border pixels left out of the metrics.", min=0)
+    percentile: float = option(97.0, "Display exposure: this percentile of the ground truth maps to white.",
+                               min=0, max=100, min_open=True)
+    error_max: float = option(0.2, "Error map: this sRGB error is white.", min=0, min_open=True)
+    chunk: int = option(8192, "Rays per chunk (bounds the memory).", min=1)
+    device: str = option("cpu", "Torch device.", choices=("cpu", "cuda"))
+
+
+@dataclass
+class EvalOutput(Record):
+    """What `eval` hands on: where each view's truth came from, and the mean metrics."""
+
+    stage: ClassVar[str] = "eval"
+    ground_truth: dict  # view → "synth" | "noisy held-out frame" | the user's file
+    mean: dict  # method → {"unmasked", "masked"}
 
 
 def read_truth(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -156,6 +183,8 @@ def _truth_for(scene: Scene, views: PosedViews, name: str, opts: EvalOptions):
     if name in opts.truth:
         truth, alpha = read_truth(Path(opts.truth[name]))
         return truth, alpha, str(opts.truth[name])
+    from rawtool.stages.views import ground_truth
+
     gt = ground_truth(scene, name)
     if gt is not None:
         return gt[..., :3], (gt[..., 3] if gt.shape[-1] > 3 else None), "synth"
@@ -165,15 +194,44 @@ def _truth_for(scene: Scene, views: PosedViews, name: str, opts: EvalOptions):
 def _models(scene: Scene, views: PosedViews, main) -> dict:
     """method → training run: the main run (RawNeRF, or the LDR baseline when trained in
     LDR mode) and `train_ldr` when present."""
+    from rawtool.stages.views import trained_run
+
     runs = {("rawnerf" if main.mode == "raw" else "ldr_baseline"): main}
     if "ldr_baseline" not in runs and scene.read_manifest("train_ldr") is not None:
         runs["ldr_baseline"] = trained_run(scene, views, "train_ldr")
     return runs
 
 
-def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
-    """Evaluate the trained model(s) on held-out views; returns the manifest."""
+def truth_reason(sources: dict) -> str:
+    """Why each view's truth is what it is (`sources`: view → where its truth came from)."""
+    kinds = set(sources.values())
+    if kinds and not kinds & {"synth", "noisy held-out frame"}:
+        return "user-named clean frames (--truth)"
+    if kinds == {"synth"}:
+        return "clean synthetic views (synth)"
+    return "per view: " + ", ".join(f"{n}: {s}" for n, s in sources.items())
+
+
+def ldr_reason(scene: Scene, present: bool) -> str:
+    if present:
+        return "from train_ldr/"
+    return f"no {scene.stage_dir('train_ldr')}; run `rawtool train {scene.root} --mode ldr` for one"
+
+
+def mask_reason(masked: bool) -> str:
+    if masked:
+        return "foreground masks from --mask or the truth's alpha"
+    return "no foreground mask given (--mask VIEW=PNG or an alpha channel): unmasked only"
+
+
+def run(scene: Scene, opts: EvalOptions | None = None, progress: bool = True) -> dict:
+    """Affine-aligned PSNR/SSIM of SCENE's held-out views; eval/eval.json and comparison panels."""
+    from nerf.views import render_image
     from rawtool.progress import progress as progress_bar
+    from rawtool.stages.views import check_device, load_trained
+
+    opts = opts or EvalOptions()
+    check_device(opts.device)
 
     views, main = load_trained(scene)
     names = list(opts.views) or [views.names[i] for i in main.test]
@@ -183,11 +241,8 @@ def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
         views.index(n)
     runs = _models(scene, views, main)
     models = {k: r.load_model(opts.device).eval() for k, r in runs.items()}
-    config = {**asdict(opts), "truth": {k: str(v) for k, v in opts.truth.items()},
-              "mask": {k: str(v) for k, v in opts.mask.items()}}
-    with StageWriter(scene, "eval", config) as wr:
-        wr.record_inputs([scene.stage_dir(s) / MANIFEST for s in ("train", "train_ldr", "synth")
-                          if (scene.stage_dir(s) / MANIFEST).is_file()])
+    with StageWriter(scene, "eval", opts.config()) as wr:
+        wr.record_inputs(STAGE.inputs(scene))
         wr.record_inputs([Path(p) for p in list(opts.truth.values()) + list(opts.mask.values())
                           if Path(p).resolve().is_relative_to(scene.root.resolve())])
         per_view, sources = {}, {}
@@ -233,23 +288,20 @@ def run(scene: Scene, opts: EvalOptions, progress: bool = True) -> dict:
                          "truth), then §4.3 postprocessing at the truth's exposure; LDR per sRGB plane",
             "infinite_psnr": "psnr is null and psnr_infinite true where the aligned image equals the truth exactly",
             "views": per_view, "mean": means})
-        kinds = sorted(set(sources.values()))
-        wr.decide("ground_truth", kinds, "user-named clean frames (--truth)" if kinds and all(
-            k not in ("synth", "noisy held-out frame") for k in kinds) else
-            "clean synthetic views (synth)" if kinds == ["synth"] else
-            f"per view: {', '.join(f'{n}: {s}' for n, s in sources.items())}")
-        wr.decide("ldr_baseline", "ldr_baseline" in runs,
-                  f"from {runs['ldr_baseline'].stage}/" if "ldr_baseline" in runs
-                  else f"no {scene.stage_dir('train_ldr')}; run `rawtool train {scene.root} --mode ldr` for one")
+        wr.decide("ground_truth", sorted(set(sources.values())), truth_reason(sources))
+        wr.decide("ldr_baseline", "ldr_baseline" in runs, ldr_reason(scene, "ldr_baseline" in runs))
         wr.decide("alignment_fit", "display range",
                   "eqs. 29-30 fitted over the pixels whose truth the display exposure does not clip, so that "
                   "a few HDR highlights do not set the gain of the whole image")
-        wr.decide("masked_metrics", any(v["mask"] for v in per_view.values()),
-                  "foreground masks from --mask or the truth's alpha" if any(v["mask"] for v in per_view.values())
-                  else "no foreground mask given (--mask VIEW=PNG or an alpha channel): unmasked only")
+        masked = any(v["mask"] for v in per_view.values())
+        wr.decide("masked_metrics", masked, mask_reason(masked))
         for k, m in means.items():
             u = m["unmasked"]
             wr.figures[f"{k}_psnr"] = u["psnr"] if not u["psnr_infinite"] else "inf"
             wr.figures[f"{k}_ssim"] = round(u["ssim"], 4)
         wr.figures["views"] = len(names)
-        return wr.commit()
+        return wr.commit(EvalOutput(sources, means))
+
+
+STAGE = Stage("eval", "affine-aligned PSNR/SSIM of held-out views, comparison panels", EvalOptions, run,
+              inputs=manifests_input("train", "train_ldr", "synth"), upstream=("train", "train_ldr"))

@@ -12,9 +12,12 @@ wrote.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.progress import progress as progress_bar
 from rawtool.io.arrays import NpyStackWriter
@@ -22,7 +25,7 @@ from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
 from rawtool.raw.levels import normalise, saturated
-from rawtool.scene import Scene, StageWriter, write_json_atomic
+from rawtool.scene import Scene, StageWriter, raw_inputs, write_json_atomic
 
 SHUTTER_TOLERANCE = 0.01  # shutter times within 1 % are one speed
 DONE = "frames.done.json"  # in the temp folder: the records of the frames already written
@@ -51,8 +54,32 @@ def _check_consistent(metas) -> None:
             raise RawtoolError(f"{m.path}: CFA layout differs from {first.path}; a scene needs one camera")
 
 
-def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = None, progress: bool = True) -> dict:
-    """Ingest every `raw/*.dng` of the scene; returns the manifest."""
+@dataclass
+class IngestOptions(Options):
+    """Options of `rawtool ingest`."""
+
+    bin2x2: bool = option(False, "Downsample 2× by 2×2 Bayer-block binning.", flags=("--bin",))
+    exposure_time: float | None = option(None, "Shutter time in seconds for frames whose EXIF has none.",
+                                         min=0, min_open=True)
+
+
+@dataclass
+class IngestOutput(Record):
+    """What `ingest` hands on to later stages."""
+
+    stage: ClassVar[str] = "ingest"
+    frames: int
+    width: int
+    height: int
+    linear: bool  # a linear (demosaiced) DNG: no Bayer mask
+    exposure_scaling: bool  # more than one shutter speed
+    shutter_speeds: list
+
+
+def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) -> dict:
+    """Read SCENE/raw/*.dng into normalised Bayer data + metadata; returns the manifest."""
+    opts = opts or IngestOptions()
+    bin2x2, exposure_time = opts.bin2x2, opts.exposure_time
     files = scene.raw_files()
     if not scene.raw_dir.is_dir():
         raise RawtoolError(f"{scene.raw_dir}: missing; put the DNG files there (or run `rawtool synth {scene.root}`)")
@@ -74,9 +101,8 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
     if bin2x2:
         h, w = h // 4 * 2, w // 4 * 2
     shape = (len(files), h, w, 3) if linear else (len(files), h, w)
-    config = {"bin2x2": bin2x2, "exposure_time_override": exposure_time}
-
-    inputs = files + [s for s in map(scene.sidecar, files) if s is not None]
+    config = opts.config()
+    inputs = raw_inputs(scene)
     run_key = json.dumps({"config": config, "inputs": [[str(p), p.stat().st_size, p.stat().st_mtime_ns]
                                                        for p in inputs]})
     with StageWriter(scene, "ingest", config, resume_key=run_key) as wr:
@@ -135,8 +161,10 @@ def run(scene: Scene, *, bin2x2: bool = False, exposure_time: float | None = Non
             "saturated_fraction": float(np.mean([fr["saturated_fraction"] for fr in frames])),
             "below_zero_fraction": float(np.mean([fr["below_zero_fraction"] for fr in frames])),
         })
-        return wr.commit()
+        return wr.commit(IngestOutput(len(files), w, h, linear, len(distinct) > 1, distinct))
 
+
+STAGE = Stage("ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs)
 
 
 def normalised_frame(path, meta, bin2x2: bool):

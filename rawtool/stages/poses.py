@@ -26,18 +26,21 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from rawtool.cameras import Cameras
+from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.geometry import pose_errors
 from rawtool.io import colmap
 from rawtool.io.images import write_jpeg
 from rawtool.progress import progress as progress_bar
 from rawtool.raw.tonemap import linear_rgb, tonemap
-from rawtool.scene import STAGES, Scene, StageWriter, write_json_atomic
+from rawtool.scene import Scene, StageWriter, poses_inputs, write_json_atomic
 
 MIN_IMAGES = 3
 EXHAUSTIVE_MAX_IMAGES = 100  # above this, exhaustive matching's N² pairs cost more than they give
@@ -69,21 +72,39 @@ class PosesFailed(RawtoolError):
 
 
 @dataclass
-class PosesConfig:
+class PosesOptions(Options):
     """Options of `rawtool poses`."""
 
-    camera_model: str = "SIMPLE_RADIAL"
-    matcher: str = "auto"  # auto | exhaustive | sequential
-    seed: int = 0
-    attempts: int = 5
-    min_registered: float = 1.0  # share of the images that must register
-    max_image_size: int = 1600  # longest side for SIFT (keypoints are scaled back); ≤ 0: full size
-    options: dict = field(default_factory=dict)  # "all" or attempt number ("1", "2", …) → {option: value}
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model, one camera shared by all images.",
+                               choices=colmap.CAMERA_MODELS)
+    matcher: str = option("auto", "Image pairs to match: auto = exhaustive up to 100 images, else sequential "
+                          "with loop closure.", choices=("auto", "exhaustive", "sequential"))
+    seed: int = option(0, "Random seed of attempt 1 (attempt k uses seed + k - 1).")
+    attempts: int = option(5, "Mapping attempts before giving up.", min=1)
+    min_registered: float = option(1.0, "Share of the images that must register (1 = all); below it, retry.",
+                                   min=0, max=1, min_open=True)
+    max_image_size: int = option(1600, "Longest side in pixels for SIFT (keypoints are scaled back); 0 = full "
+                                 "size.", min=0)
+    options: dict = option({}, "A COLMAP option for one attempt (a number) or all (default), e.g. "
+                           "1:init_min_num_inliers=50; repeatable. Keys: init_min_num_inliers, init_min_tri_angle, "
+                           "abs_pose_min_num_inliers, sift_peak_threshold, … (see README).",
+                           flags=("--option",), metavar="[ATTEMPT:]KEY=VALUE", parse=lambda v: parse_options(v))
+    force: bool = option(False, "Run COLMAP even when the scene ships poses (sparse/0, poses_bounds.npy).")
+
+
+@dataclass
+class PosesOutput(Record):
+    """What `poses` hands on (the cameras themselves are in `cameras.json`)."""
+
+    stage: ClassVar[str] = "poses"
+    source: str  # "colmap" | "sparse/0" | "poses_bounds.npy"
+    registered: list
+    unregistered: list
 
 
 def parse_options(items) -> dict:
     """`--option` values `[ATTEMPT:]KEY=VALUE` (ATTEMPT a number or `all`, default all) → the
-    `options` of PosesConfig."""
+    `options` of PosesOptions."""
     out: dict = {}
     for item in items or ():
         target, _, assignment = item.rpartition(":") if ":" in item else ("all", "", item)
@@ -99,23 +120,12 @@ def parse_options(items) -> dict:
     return out
 
 
-def attempt_options(cfg: PosesConfig, index: int) -> dict:
+def attempt_options(cfg: PosesOptions, index: int) -> dict:
     """The COLMAP options of attempt `index` (0-based): the relaxation step, then `--option`s."""
     opts = dict(RELAXATION[min(index, len(RELAXATION) - 1)])
     opts.update(cfg.options.get("all", {}))
     opts.update(cfg.options.get(str(index + 1), {}))
     return opts
-
-
-def _check_config(cfg: PosesConfig) -> None:
-    if cfg.camera_model not in colmap.CAMERA_MODELS:
-        raise RawtoolError(f"camera model {cfg.camera_model!r}: choose one of {', '.join(colmap.CAMERA_MODELS)}")
-    if cfg.matcher not in ("auto", "exhaustive", "sequential"):
-        raise RawtoolError(f"matcher {cfg.matcher!r}: choose auto, exhaustive or sequential")
-    if cfg.attempts < 1:
-        raise RawtoolError("--attempts must be at least 1")
-    if not 0 < cfg.min_registered <= 1:
-        raise RawtoolError("--min-registered must be a share in (0, 1]")
 
 
 def _say(progress: bool, line: str) -> None:
@@ -187,17 +197,28 @@ def score_against_truth(poses: dict[str, np.ndarray], truth: dict) -> dict | Non
 
 def _write_outputs(w: StageWriter, scene: Scene, poses: dict[str, np.ndarray], camera: dict,
                    files: dict[str, Path], source: str, model: str | None, extra: dict) -> list[str]:
-    """cameras.json and transforms.json for the registered views; returns the unregistered."""
-    registered = sorted(n for n in files if n in poses)
-    unregistered = sorted(n for n in files if n not in poses)
-    stage_final = scene.stage_dir("poses")
-    views = [{"name": n, "file": _final_rel(scene, w, files[n]), "c2w": poses[n].tolist()} for n in registered]
+    """`_write_cameras` of poses by view name and a cameras.json `camera` dict."""
+    names = sorted(poses)
+    cameras = Cameras.from_json({"camera": camera, "views": [{"name": n, "c2w": poses[n]} for n in names]})
+    return _write_cameras(w, scene, cameras, files, source, model, extra)
+
+
+def _write_cameras(w: StageWriter, scene: Scene, cameras: Cameras, files: dict[str, Path], source: str,
+                   model: str | None, extra: dict) -> list[str]:
+    """cameras.json and transforms.json for the views of `files` that `cameras` poses, in name
+    order; returns the others (unregistered)."""
+    posed_names = set(cameras.names)
+    registered = sorted(n for n in files if n in posed_names)
+    unregistered = sorted(n for n in files if n not in posed_names)
+    posed = cameras.select(registered)
+    rel = {n: _final_rel(scene, w, files[n]) for n in registered}
     write_json_atomic(w.path("cameras"), {
         "convention": CONVENTION, "source": source, "model": model,
-        "camera": camera, "views": views, "unregistered": unregistered, **extra,
+        **posed.to_json(files=rel), "unregistered": unregistered, **extra,
     })
-    frames = [(Path(os.path.relpath(scene.root / v["file"], stage_final)).as_posix(), poses[v["name"]]) for v in views]
-    colmap.write_transforms_json(w.path("transforms"), camera, frames)
+    stage_final = scene.stage_dir("poses")
+    colmap.write_transforms_json(w.path("transforms"), posed, [
+        Path(os.path.relpath(scene.root / rel[n], stage_final)).as_posix() for n in registered])
     return unregistered
 
 
@@ -211,69 +232,62 @@ def _final_rel(scene: Scene, w: StageWriter, path: Path) -> str:
 
 # -- shipped poses ------------------------------------------------------------------------------------
 
-def _run_shipped(scene: Scene, cfg: PosesConfig) -> dict:
+def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
     """Poses from the scene's own `sparse/0` (or `poses_bounds.npy`): no COLMAP run."""
     images = {p.stem: p for p in scene.image_files()}
-    with StageWriter(scene, "poses", {**asdict(cfg), "force": False}) as w:
-        w.record_inputs(STAGES["poses"].inputs(scene))
+    with StageWriter(scene, "poses", cfg.config()) as w:
+        w.record_inputs(poses_inputs(scene))
         extra, model_figures = {}, {}
         if scene.sparse_dir.is_dir():
             rec = colmap.read_model(scene.sparse_dir)
-            camera = colmap.model_camera(rec)
-            model_poses = colmap.model_poses(rec)
-            poses = {Path(n).stem: m for n, m in model_poses.items()}
-            files = images or {Path(n).stem: scene.images_dir / n for n in model_poses}
+            cameras = colmap.model_cameras(rec)
+            files = images or {Path(n).stem: scene.images_dir / n for n in colmap.model_poses(rec)}
             source, model = "sparse/0", scene.rel(scene.sparse_dir)
-            w.decide("colmap", "skipped", f"the scene ships a COLMAP model ({model}: {len(poses)} images); "
+            w.decide("colmap", "skipped", f"the scene ships a COLMAP model ({model}: {len(cameras)} images); "
                      "pass --force to run COLMAP anyway")
             w.decide("sparse_model", "left out", f"not copied: later stages read the scene's own {model}")
             model_figures = {"points3D": int(rec.num_points3D()),
                              "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
         else:
-            c2w, hwf, near_far = colmap.read_poses_bounds(scene.poses_bounds)
+            llff, near_far = colmap.read_poses_bounds(scene.poses_bounds)
             names = sorted(images) or [p.stem for p in scene.raw_files()]
-            if len(names) != len(c2w):
-                raise RawtoolError(f"{scene.poses_bounds}: {len(c2w)} poses but {len(names)} images in "
-                                   f"{scene.images_dir if images else scene.raw_dir}; LLFF rows follow sorted image names")
-            h, wd, f = (float(x) for x in hwf[0])
-            scale = 1.0
+            if len(names) != len(llff):
+                where = scene.images_dir if images else scene.raw_dir
+                raise RawtoolError(f"{scene.poses_bounds}: {len(llff)} poses but {len(names)} images in {where}; "
+                                   "LLFF rows follow sorted image names")
+            cameras = llff.renamed(names)
             if images:
                 width, height = _check_images([images[n] for n in names])
-                scale = width / wd
-                if abs(height / h - scale) > 0.01:
-                    raise RawtoolError(f"{scene.poses_bounds}: hwf {h:g}×{wd:g} has another aspect ratio than "
-                                       f"the images ({width}×{height})")
-                h, wd = height, width
-            camera = {"model": "PINHOLE", "width": int(round(wd)), "height": int(round(h)),
-                      "fx": f * scale, "fy": f * scale, "cx": wd / 2, "cy": h / 2,
-                      "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}
-            poses = dict(zip(names, c2w))
+                if abs(height / llff.height - width / llff.width) > 0.01:
+                    raise RawtoolError(f"{scene.poses_bounds}: hwf {llff.height}×{llff.width} has another "
+                                       f"aspect ratio than the images ({width}×{height})")
+                cameras = cameras.scaled(width, height)
+            scale = cameras.width / llff.width
             files = images or {n: scene.raw_dir / f"{n}.dng" for n in names}
             source, model = "poses_bounds.npy", None
             extra["shipped_bounds"] = {n: [float(a), float(b)] for n, (a, b) in zip(names, near_far)}
             w.decide("colmap", "skipped", "the scene ships LLFF poses_bounds.npy; pass --force to run COLMAP anyway")
-            w.decide("intrinsics", camera["model"], f"from the LLFF hwf column (focal {f:g} px at {hwf[0][1]:g} wide"
-                     + (f", scaled ×{scale:.4g} to the {camera['width']}×{camera['height']} images)" if scale != 1 else ")")
-                     + "; no distortion")
+            w.decide("intrinsics", cameras.model, f"from the LLFF hwf column (focal {llff.fx:g} px at "
+                     f"{llff.width} wide" + (f", scaled ×{scale:.4g} to the {cameras.width}×{cameras.height} "
+                                                "images)" if scale != 1 else ")") + "; no distortion")
             w.decide("sparse_model", "left out", "the scene ships no 3D points; `bounds` uses the shipped near/far")
-        unregistered = _write_outputs(w, scene, poses, camera, files, source, model, extra)
+        unregistered = _write_cameras(w, scene, cameras, files, source, model, extra)
         if unregistered:
             w.warn(f"{len(unregistered)} image(s) not in the shipped poses ({', '.join(unregistered)}); "
                    "excluded from training downstream")
         w.figures.update({"registered": len(files) - len(unregistered), "images": len(files), **model_figures})
-        return w.commit()
+        return w.commit(PosesOutput(source, sorted(n for n in files if n not in unregistered), unregistered))
 
 
 # -- COLMAP ----------------------------------------------------------------------------------------------
 
-def run(scene: Scene, cfg: PosesConfig | None = None, force: bool = False, progress: bool = True) -> dict:
-    """Estimate the scene's camera poses (or read the shipped ones); returns the manifest."""
-    cfg = cfg or PosesConfig()
-    _check_config(cfg)
+def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) -> dict:
+    """Estimate camera poses of SCENE with COLMAP (or read the poses it ships); returns the manifest."""
+    cfg = cfg or PosesOptions()
     if not scene.root.is_dir():
         raise RawtoolError(f"{scene.root}: no such scene folder")
     shipped = scene.sparse_dir.is_dir() or scene.poses_bounds.is_file()
-    if shipped and not force:
+    if shipped and not cfg.force:
         return _run_shipped(scene, cfg)
 
     files = scene.image_files()
@@ -295,10 +309,10 @@ def run(scene: Scene, cfg: PosesConfig | None = None, force: bool = False, progr
     matcher = cfg.matcher if cfg.matcher != "auto" else (
         "exhaustive" if n_images <= EXHAUSTIVE_MAX_IMAGES else "sequential")
     truth = _truth(scene)
-    config = {**asdict(cfg), "force": force}
+    config = cfg.config()
 
     with StageWriter(scene, "poses", config) as w:
-        w.record_inputs(STAGES["poses"].inputs(scene))
+        w.record_inputs(poses_inputs(scene))
         if use_previews:
             files = _make_previews(scene, w, progress)
             width, height = _check_images(files)
@@ -374,7 +388,11 @@ def run(scene: Scene, cfg: PosesConfig | None = None, force: bool = False, progr
             w.figures.update({k: v for k, v in score.items() if k != "alignment"})
         elif truth is None:
             w.decide("ground_truth", None, "no synth ground truth: pose errors not measured")
-        return w.commit()
+        return w.commit(PosesOutput("colmap", sorted(n for n in by_stem if n in poses), unregistered))
+
+
+STAGE = Stage("poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", PosesOptions, run,
+              inputs=poses_inputs)
 
 
 def _attempt(k: int, cfg: PosesConfig, image_dir: Path, names: list[str], matcher: str, work: Path,

@@ -18,40 +18,50 @@ manifest says which). An LDR-baseline model renders display sRGB: PNG, depth and
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
-import torch
 
-from nerf.rays import Cameras, make_cameras
-from nerf.views import render_image, resize_cameras
+from rawtool.declare import Options, Stage, option
 from rawtool.errors import RawtoolError
-from rawtool.geometry import ellipse_path, spiral_path
-from rawtool.io.images import video_encoder, write_exr, write_mp4, write_png
-from rawtool.progress import progress as progress_bar
-from rawtool.raw.tonemap import tonemap
-from rawtool.scene import MANIFEST, Scene, StageWriter
-from rawtool.stages.views import PosedViews, TrainedRun, load_trained
+from rawtool.scene import Scene, StageWriter, manifests_input
 
 VIEW_SETS = ("test", "train", "views")
 PATH_SETS = ("spiral", "ellipse", "auto")
 
 
 @dataclass
-class RenderOptions:
-    """Options of `rawtool render`."""
+class PictureOptions(Options):
+    """The options `render` and `defocus` share: output size, display exposure, frame rate, device."""
 
-    paths: tuple = ("test", "auto")
-    views: tuple = ()
-    frames: int = 60
-    size: tuple | None = None  # (width, height)
-    downscale: float = 1.0
-    exposure: float | None = None
-    ev: float = 0.0
-    fps: float = 24.0
-    half: bool = False
-    chunk: int = 8192
-    device: str = "cpu"
+    size: tuple[int, int] | None = option(None, "Output size in pixels (default: the frames').", min=1, metavar="W H")
+    downscale: float = option(1.0, "Output size = the frames' size / this factor (ignored with --size).",
+                              min=0, min_open=True)
+    exposure: float | None = option(None, "Linear value mapped to white in the PNGs [default: 97th percentile of "
+                                    "a training view].", min=0, min_open=True)
+    ev: float = option(0.0, "Exposure compensation of the PNGs in stops.")
+    fps: float = option(24.0, "Frame rate of the MP4s.", min=0, min_open=True)
+    device: str = option("cpu", "Torch device.", choices=("cpu", "cuda"))
+
+
+@dataclass
+class RenderOptions(PictureOptions):
+    """Options of `rawtool render` (after the shared picture options)."""
+
+    paths: tuple[str, ...] | None = option(
+        None, "Frame set, repeatable: held-out views, training views, --view views, or a camera path (auto: spiral "
+        "for forward-facing scenes, ellipse for 360°) [default: test and auto; views when --view names some].",
+        choices=VIEW_SETS + PATH_SETS, flags=("--path",))
+    views: tuple[str, ...] = option((), "Render this posed view (repeatable).", flags=("--view",))
+    frames: int = option(60, "Frames of each camera path.", min=1)
+    half: bool = option(False, "Half-float EXRs (lossless zip either way) instead of float.")
+    chunk: int = option(8192, "Rays per chunk (bounds the memory).", min=1)
+
+    def frame_paths(self) -> tuple[str, ...]:
+        """The frame sets asked for: `paths`, else the named views, else test and auto."""
+        if self.paths:
+            return tuple(self.paths) + (("views",) if self.views and "views" not in self.paths else ())
+        return ("views",) if self.views else ("test", "auto")
 
 
 def output_size(width: int, height: int, size, downscale: float) -> tuple[int, int]:
@@ -67,8 +77,13 @@ def output_size(width: int, height: int, size, downscale: float) -> tuple[int, i
     return w, h
 
 
-def path_cameras(views: PosedViews, kind: str, frames: int, width: int, height: int) -> tuple[str, Cameras]:
-    """(set name, pinhole cameras) of a generated camera path at `width`×`height`."""
+def path_cameras(views, kind: str, frames: int, width: int, height: int):
+    """(set name, pinhole cameras) of a generated camera path at `width`×`height` (`views`:
+    the scene's `PosedViews`)."""
+    from nerf.rays import make_cameras
+    from nerf.views import resize_cameras
+    from rawtool.geometry import ellipse_path, spiral_path
+
     if kind == "auto":
         kind = "spiral" if views.layout == "forward" else "ellipse"
     c2w = views.cameras.c2w.double().numpy()
@@ -78,10 +93,16 @@ def path_cameras(views: PosedViews, kind: str, frames: int, width: int, height: 
     return kind, resize_cameras(cams, width, height)
 
 
-def frame_sets(views: PosedViews, run: TrainedRun, opts: RenderOptions, width: int, height: int) -> list:
-    """[(set, cameras, frame names, is_path)] in the order asked."""
+def frame_sets(views, run, opts: RenderOptions, width: int, height: int) -> list:
+    """[(set, cameras, frame names, is_path)] in the order asked (`views`: `PosedViews`, `run`:
+    `TrainedRun`)."""
+    import torch
+
+    from nerf.rays import Cameras
+    from nerf.views import resize_cameras
+
     sets = []
-    for kind in dict.fromkeys(opts.paths):
+    for kind in dict.fromkeys(opts.frame_paths()):
         if kind in PATH_SETS:
             if opts.frames < 1:
                 raise RawtoolError(f"--frames {opts.frames}: a path needs at least one frame")
@@ -105,11 +126,41 @@ def frame_sets(views: PosedViews, run: TrainedRun, opts: RenderOptions, width: i
     return sets
 
 
-def run(scene: Scene, opts: RenderOptions, progress: bool = True) -> dict:
-    """Render the frame sets of `opts`; returns the manifest."""
+def exposure_reason(hdr: bool, fixed: bool, view: str) -> str:
+    if not hdr:
+        return "LDR baseline: the model renders display sRGB; no exposure to choose"
+    return "fixed by --exposure" if fixed else f"97th percentile of training view {view} at the reference exposure"
+
+
+def outputs_reason(hdr: bool) -> str:
+    if hdr:
+        return "camera-RGB and linear-sRGB EXRs, depth, opacity, PNG"
+    return "LDR baseline renders display sRGB: PNG, depth and opacity only (no HDR EXR)"
+
+
+def video_reason(has_path: bool, encoder: str | None) -> str:
+    """`encoder`: where the ffmpeg comes from, None without one."""
+    if not has_path:
+        return "no camera path asked for"
+    if encoder:
+        return f"MP4 (H.264) through ffmpeg from {encoder}"
+    return "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only"
+
+
+def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) -> dict:
+    """Render the trained model of SCENE: EXR (camera and linear RGB), depth, opacity, PNG, MP4."""
+    import torch
+
+    from nerf.views import render_image
+    from rawtool.io.images import video_encoder, write_exr, write_mp4, write_png
+    from rawtool.progress import progress as progress_bar
+    from rawtool.raw.tonemap import tonemap
+    from rawtool.stages.views import check_device, load_trained
+
+    opts = opts or RenderOptions()
+    check_device(opts.device)
     views, trained = load_trained(scene)
-    if opts.views and "views" not in opts.paths:
-        opts = RenderOptions(**{**asdict(opts), "paths": tuple(opts.paths) + ("views",)})
+    opts = replace(opts, paths=opts.frame_paths())
     width, height = output_size(views.cameras.width, views.cameras.height, opts.size, opts.downscale)
     sets = frame_sets(views, trained, opts, width, height)
     model = trained.load_model(opts.device)
@@ -120,9 +171,8 @@ def run(scene: Scene, opts: RenderOptions, progress: bool = True) -> dict:
         white = opts.exposure if opts.exposure is not None else views.display_white(trained.train[0])
     raw_to_rgb = views.raw_to_rgb
     encoder = video_encoder()
-    config = {**asdict(opts), "paths": list(opts.paths), "views": list(opts.views)}
-    with StageWriter(scene, "render", config) as wr:
-        wr.record_inputs([scene.stage_dir("train") / MANIFEST])
+    with StageWriter(scene, "render", opts.config()) as wr:
+        wr.record_inputs(STAGE.inputs(scene))
         rays, seconds, written = 0, 0.0, {}
         for set_name, cams, names, is_path in sets:
             pngs = []
@@ -151,18 +201,16 @@ def run(scene: Scene, opts: RenderOptions, progress: bool = True) -> dict:
             if is_path and encoder is not None:
                 write_mp4(wr.path("video", set=set_name), pngs, opts.fps, encoder[1])
         wr.decide("exposure", white if hdr else None,
-                  ("fixed by --exposure" if opts.exposure is not None else
-                   f"97th percentile of training view {views.names[trained.train[0]]} at the reference exposure")
-                  if hdr else "LDR baseline: the model renders display sRGB; no exposure to choose")
-        wr.decide("outputs", "hdr" if hdr else "ldr",
-                  "camera-RGB and linear-sRGB EXRs, depth, opacity, PNG" if hdr
-                  else "LDR baseline renders display sRGB: PNG, depth and opacity only (no HDR EXR)")
+                  exposure_reason(hdr, opts.exposure is not None, views.names[trained.train[0]]))
+        wr.decide("outputs", "hdr" if hdr else "ldr", outputs_reason(hdr))
         has_path = any(p for *_, p in sets)
         wr.decide("video", encoder[0] if encoder and has_path else None,
-                  ("no camera path asked for" if not has_path else
-                   f"MP4 (H.264) through ffmpeg from {encoder[0]}" if encoder else
-                   "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only"))
+                  video_reason(has_path, encoder[0] if encoder else None))
         wr.timings["render_s"] = round(seconds, 3)
         wr.figures.update({"frames": written, "width": width, "height": height,
                            "rays_per_s": round(rays / max(seconds, 1e-9)), "exposure_white": white})
         return wr.commit()
+
+
+STAGE = Stage("render", "HDR renders (EXR), depth, opacity, tonemapped PNG, MP4 of camera paths", RenderOptions, run,
+              inputs=manifests_input("train"), upstream=("train",))

@@ -4,9 +4,19 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import dataclass
 
+from rawtool.declare import Options, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, atomic_path
+from rawtool.stages.train import MODES, TrainOutput, stage_name
+
+
+@dataclass
+class ReportOptions(Options):
+    """Options of `rawtool report`."""
+
+    mode: str = option("raw", "raw: the RawNeRF run (train/); ldr: the LDR baseline (train_ldr/).", choices=MODES)
 
 
 def read_metrics(scene: Scene, stage: str = "train") -> list[dict]:
@@ -40,18 +50,19 @@ def plot(scene: Scene, rows: list[dict], stage: str = "train") -> str:
     import matplotlib.pyplot as plt
 
     m = scene.require(stage)
+    record = TrainOutput.read(scene, stage)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     t = [r["wall_s"] for r in rows]
     ax.plot(t, [r["train_psnr"] for r in rows], lw=1, alpha=0.6, label="train batch (vs noisy targets)")
     held = [(r["wall_s"], r["heldout_psnr"]) for r in rows if not math.isnan(r.get("heldout_psnr", math.nan))]
     if held:
-        ax.plot(*zip(*held), "o-", lw=2, label=f"held-out, aligned sRGB (vs {m['decisions']['heldout_reference']['value']})")
+        ax.plot(*zip(*held), "o-", lw=2, label=f"held-out, aligned sRGB (vs {record.heldout_reference})")
     noisy = m["figures"].get("noisy_input_psnr")
     if noisy:
         ax.axhline(noisy, color="grey", ls="--", label=f"noisy input {noisy:.1f} dB")
     ax.set_xlabel("training time (s)")
     ax.set_ylabel("PSNR (dB)")
-    ax.set_title(f"{scene.root.name}: error against run time ({m['config']['mode']}, {m['config']['device']})")
+    ax.set_title(f"{scene.root.name}: error against run time ({record.mode}, {m['config']['device']})")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -62,9 +73,19 @@ def plot(scene: Scene, rows: list[dict], stage: str = "train") -> str:
     return str(out)
 
 
-def run(scene: Scene, stage: str = "train") -> tuple[str, str]:
-    """(path of the plot, text table) of `train` (RawNeRF) or `train_ldr` (the LDR baseline)."""
+def run(scene: Scene, opts: ReportOptions | None = None) -> dict:
+    """Plot error against run time of SCENE's training (train/report.png) and print a table."""
+    stage = stage_name((opts or ReportOptions()).mode)
     rows = read_metrics(scene, stage)
     if not rows:
         raise RawtoolError(f"{scene.artifact(stage, 'metrics')}: no rows yet")
-    return plot(scene, rows, stage), table(rows)
+    return {"plot": plot(scene, rows, stage), "table": table(rows), "rows": rows}
+
+
+def describe(result: dict) -> None:
+    print(result["table"])
+    print(f"plot: {result['plot']}")
+
+
+STAGE = Stage("report", "error against run time of a training run (plot and table)", ReportOptions, run,
+              folder=None, progress=False, describe=describe)

@@ -10,11 +10,15 @@ normalised raw scale before noise and miscalibration, z-depth EXR, cameras JSON)
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import json
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
+from rawtool.cameras import Cameras
+from rawtool.declare import Options, Stage, option
 from rawtool.errors import RawtoolError
+from rawtool.io import colmap
 from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import write_dng
 from rawtool.io.images import write_exr, write_jpeg, write_png
@@ -34,14 +38,14 @@ COLOR_MATRIX_A = np.array([[0.6159, -0.0945, -0.0745], [-0.6846, 1.3563, 0.3684]
 
 
 @dataclass
-class SynthConfig:
-    """Options of `rawtool synth` (the presets below fill them)."""
+class Preset:
+    """Every parameter of a synthetic scene (the presets below; `SynthOptions` overrides them)."""
 
     views: int = 24
     width: int = 240
     height: int = 180
     layout: str = "forward"
-    shutters: list = field(default_factory=lambda: [1 / 60])
+    shutters: tuple = (1 / 60,)
     iso: float = 400.0
     brightness: float = 0.5  # normalised raw value of a white diffuse surface at the longest shutter
     emitters: int = 0
@@ -50,7 +54,7 @@ class SynthConfig:
     white_level: int = 4095
     hot_pixels: int = 0
     saturated_row: bool = False
-    miscalibration: list | None = None  # per-channel gain of the fast shutters (§4.4)
+    miscalibration: tuple | None = None  # per-channel gain of the fast shutters (§4.4)
     noise: bool = True  # False: quantisation only (the "∞ shutter" clean case of Table 2)
     optics_blur: float = 1.0  # σ in pixels of the lens + anti-aliasing filter's Gaussian PSF
     jpeg_blur: float = 0.7
@@ -58,34 +62,67 @@ class SynthConfig:
 
 
 PRESETS = {
-    "demo": SynthConfig(),
-    "dark": SynthConfig(
-        views=32, shutters=[1 / 30, 1 / 120], iso=3200, brightness=0.3, emitters=3,
-        hot_pixels=20, saturated_row=True, miscalibration=[0.89, 0.93, 0.75], jpeg_blur=1.5,
+    "demo": Preset(),
+    "dark": Preset(
+        views=32, shutters=(1 / 30, 1 / 120), iso=3200, brightness=0.3, emitters=3,
+        hot_pixels=20, saturated_row=True, miscalibration=(0.89, 0.93, 0.75), jpeg_blur=1.5,
     ),
-    "360": SynthConfig(views=32, layout="360"),
+    "360": Preset(views=32, layout="360"),
 }
+_PRESET = "the preset's"
 
 
-def config_for(preset: str, **overrides) -> SynthConfig:
-    """A preset's configuration with the non-None overrides applied."""
-    if preset not in PRESETS:
-        raise RawtoolError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    cfg = replace(PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None})
-    if cfg.layout not in ("forward", "360"):
-        raise RawtoolError(f"unknown layout {cfg.layout!r}; choose forward or 360")
-    if cfg.views < 1 or cfg.width < 8 or cfg.height < 8 or min(cfg.shutters) <= 0:
-        raise RawtoolError("views must be ≥ 1, width and height ≥ 8, shutter times > 0")
-    return cfg
+@dataclass
+class SynthOptions(Options):
+    """Options of `rawtool synth`: a preset, and overrides of its parameters (None: the preset's)."""
+
+    preset: str = option("demo", "demo (small, clean), dark (dark, noisy, two shutter speeds, emitters) or 360.",
+                         choices=tuple(PRESETS))
+    views: int | None = option(None, f"Number of views [default: {_PRESET}].", min=1)
+    width: int | None = option(None, f"Image width in pixels [default: {_PRESET}].", min=8)
+    height: int | None = option(None, f"Image height in pixels [default: {_PRESET}].", min=8)
+    layout: str | None = option(None, f"Forward-facing or 360° cameras [default: {_PRESET}].",
+                                choices=("forward", "360"))
+    shutters: tuple[float, ...] | None = option(None, "Shutter time in seconds; repeat for a multi-exposure "
+                                                f"scene [default: {_PRESET}].", min=0, min_open=True,
+                                                flags=("--shutter",))
+    iso: float | None = option(None, f"ISO (sets shot and read noise) [default: {_PRESET}].", min=0, min_open=True)
+    brightness: float | None = option(None, "Normalised raw value of a white surface at the longest shutter "
+                                      f"[default: {_PRESET}].", min=0, min_open=True)
+    emitters: int | None = option(None, "Small emitters 100-1000× brighter than the diffuse surfaces "
+                                  f"[default: {_PRESET}].", min=0)
+    cfa: str | None = option(None, f"Bayer pattern [default: {_PRESET}].", choices=("RGGB", "BGGR", "GRBG", "GBRG"))
+    hot_pixels: int | None = option(None, f"Number of stuck-at-white pixels per frame [default: {_PRESET}].", min=0)
+    saturated_row: bool | None = option(None, f"Saturate the first row (as iPhone raws) [default: {_PRESET}].")
+    miscalibration: tuple[float, float, float] | None = option(
+        None, f"Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75 [default: {_PRESET}].",
+        min=0, min_open=True, metavar="R G B")
+    noise: bool | None = option(None, "Shot + read noise; --no-noise: quantisation only "
+                                f"[default: {_PRESET}, on].")
+    optics_blur: float | None = option(None, "σ in pixels of the lens's Gaussian PSF (0: a perfect lens, "
+                                       f"aliased) [default: {_PRESET}, 1.0].", min=0)
+    seed: int | None = option(None, f"Random seed (geometry, textures, cameras, noise) [default: {_PRESET}, 0].")
+    true_poses: bool = option(False, "Also write the true cameras and depth ranges as poses_bounds.npy (the "
+                              "LLFF layout), which `rawtool poses` reads instead of running COLMAP.")
+    force: bool = option(False, "Replace raw/ and images/ if the folder has them.")
+
+    def resolve(self) -> Preset:
+        """The preset with the overrides applied."""
+        overrides = {f.name: getattr(self, f.name) for f in fields(Preset)
+                     if f.name in self.__dataclass_fields__ and getattr(self, f.name) is not None}
+        return replace(PRESETS[self.preset], **overrides)
 
 
 def view_name(i: int) -> str:
     return f"view_{i:03d}"
 
 
-def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = True) -> dict:
-    """Generate the scene into `scene` (refusing to replace user data unless `force`)."""
-    if not force and (scene.raw_files() or scene.image_files()):
+def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -> dict:
+    """Make a synthetic raw scene with ground truth in SCENE (refusing to replace user data
+    unless `force`)."""
+    opts = opts or SynthOptions()
+    cfg = opts.resolve()
+    if not opts.force and (scene.raw_files() or scene.image_files()):
         raise RawtoolError(f"{scene.raw_dir}: already holds raw or image files; pass --force to replace them")
     pattern = parse_cfa(cfg.cfa)
     rng = np.random.default_rng(cfg.seed)
@@ -100,7 +137,8 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
     gain = np.asarray(cfg.miscalibration if cfg.miscalibration else [1.0, 1.0, 1.0], dtype=np.float32)
     black = np.full((2, 2), cfg.black_level, dtype=np.float64)
 
-    with StageWriter(scene, "synth", asdict(cfg), targets=("raw", "images")) as w:
+    config = {**opts.config(), "resolved": json.loads(json.dumps(asdict(cfg)))}
+    with StageWriter(scene, "synth", config, targets=("raw", "images")) as w:
         records, depths, saturated, snr = [], [], 0, []
         for i, cam in enumerate(progress_bar(cameras, "synth", "view", progress)):
             name = view_name(i)
@@ -162,9 +200,26 @@ def run(scene: Scene, cfg: SynthConfig, force: bool = False, progress: bool = Tr
         w.decide("miscalibration", cfg.miscalibration,
                  "per-channel gains applied to fast-shutter views (§4.4)" if cfg.miscalibration
                  else "none: a perfectly calibrated sensor")
+        w.decide("true_poses", opts.true_poses, "poses_bounds.npy holds the true cameras (--true-poses)"
+                 if opts.true_poses else "no shipped poses: `rawtool poses` runs COLMAP")
         w.figures.update({
             "views": cfg.views, "width": cfg.width, "height": cfg.height,
             "depth_min": float(all_depth.min()), "depth_max": float(all_depth.max()),
             "mean_snr": float(np.mean(snr)), "saturated_pixels": saturated,
         })
-        return w.commit()
+        manifest = w.commit()
+    ship_true_poses(scene, records if opts.true_poses else None)
+    return manifest
+
+
+def ship_true_poses(scene: Scene, records: list | None) -> None:
+    """Write the views' true cameras as the scene's `poses_bounds.npy` (near/far 0.9× and 1.1×
+    their depth range), or remove one an earlier `synth --true-poses` wrote (None)."""
+    if records is None:
+        scene.poses_bounds.unlink(missing_ok=True)
+        return
+    near_far = np.array([[0.9 * r["depth_range"][0], 1.1 * r["depth_range"][1]] for r in records])
+    colmap.write_poses_bounds(scene.poses_bounds, Cameras.from_synth_views(records), near_far)
+
+
+STAGE = Stage("synth", "synthetic raw scene with ground truth", SynthOptions, run)

@@ -1,68 +1,122 @@
 """`rawtool train`: RawNeRF (or the LDR baseline) on an ingested, posed and bounded scene.
 
-Reads the ingest, poses and bounds artifacts, holds out test views (every 8th, or named),
-and runs `nerf.trainer.train` in the stage's temp folder so that an interrupted run resumes
-from its last checkpoint. Decides, and records, only what the scene needs: exposure scaling
-only with more than one shutter speed, the Bayer mask only for CFA data, the saturation mask
-only when pixels saturated. Held-out PSNR is affine-aligned sRGB PSNR against the clean
-ground truth when the scene has one (synthetic scenes), else against the noisy held-out frames.
+Reads the ingest, poses and bounds records, holds out test views (every 8th, or named), and
+runs `nerf.trainer.train` in the stage's temp folder so that an interrupted run resumes from
+its last checkpoint. Decides, and records, only what the scene needs: exposure scaling only
+with more than one shutter speed, the Bayer mask only for CFA data, the saturation mask only
+when pixels saturated. Held-out PSNR is affine-aligned sRGB PSNR against the clean ground
+truth when the scene has one (synthetic scenes), else against the noisy held-out frames.
+`prepare` builds the training data for this stage, for the benchmarks and for the tests: one
+data path. torch and nerf are imported where used, so that the declaration loads fast.
 """
 
 from __future__ import annotations
 
+import ast
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Callable, ClassVar
 
 import numpy as np
-import torch
 
-from nerf import trainer
-from nerf.views import render_view
-from nerf.losses import training_mask
-from nerf.rays import contracted_space_for, ndc_space_for
-from rawtool.raw.align import aligned_srgb_psnr
-from rawtool.raw.cfa import demosaic_bilinear
-from rawtool.raw.tonemap import linear_rgb, tonemap
-from rawtool.scene import Scene, StageWriter, fingerprint
-from rawtool.stages.views import ground_truth, load_views, split
+from nerf.config import EPSILON, POWER, TrainConfig
+from rawtool.declare import Options, Record, Stage, option
+from rawtool.errors import RawtoolError
+from rawtool.scene import Scene, StageWriter, fingerprint, manifests_input
 
-TRAIN_OPTIONS = ("steps", "time_budget", "device", "seed", "mode", "regulariser", "regulariser_weight",
-                 "regulariser_anneal", "batch_rays", "eval_every_s", "checkpoint_every_s", "epsilon", "power")
+MODES = ("raw", "ldr")
+
+
+def parse_settings(items) -> dict:
+    """`--set KEY=VALUE` values (Python literals) → {TrainConfig field: value}."""
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise RawtoolError(f"--set {item!r}: expected KEY=VALUE, e.g. samples_per_ray=64")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 @dataclass
-class TrainOptions:
-    """Options of `rawtool train` (the nerf TrainConfig fields it exposes, and the data split)."""
+class TrainOptions(Options):
+    """Options of `rawtool train`: the training run's main settings (defaults from the nerf
+    `TrainConfig`: one source) and the data split; `trainer` sets any other TrainConfig field."""
 
-    steps: int = 3000
-    time_budget: float | None = 150.0
-    device: str = "cpu"
-    seed: int = 0
-    mode: str = "raw"
-    regulariser: str = "weight_variance"
-    regulariser_weight: float = 0.1
-    regulariser_anneal: float = 0.0
-    epsilon: float = 1e-3
-    power: float = 1.0
-    batch_rays: int = 2048
-    eval_every_s: float = 30.0
-    checkpoint_every_s: float = 30.0
-    holdout_every: int = 8
-    holdout: list = field(default_factory=list)
-    border: int = 4
-    eval_views: int = 3
+    steps: int = option(TrainConfig.steps, "Training steps (the schedule's length).", min=1)
+    time_budget: float = option(TrainConfig.time_budget, "Seconds of training; the schedule ends with the budget "
+                                "(0: steps only).", min=0)
+    device: str = option(TrainConfig.device, "Torch device.", choices=("cpu", "cuda"))
+    seed: int = option(TrainConfig.seed, "Random seed (reproducible with --time-budget 0).")
+    mode: str = option(TrainConfig.mode, "raw: RawNeRF on the raw data; ldr: the LDR-NeRF baseline on "
+                       "postprocessed sRGB images (into train_ldr/).", choices=MODES)
+    regulariser: str = option(TrainConfig.regulariser, "Weight regulariser (supplement §3.2).",
+                              choices=("weight_variance", "distortion", "none"))
+    regulariser_weight: float = option(TrainConfig.regulariser_weight,
+                                       "Its weight relative to the rendering loss.", min=0)
+    regulariser_anneal: float = option(TrainConfig.regulariser_anneal,
+                                       "Fraction of training over which the weight ramps 0 → 1 (0: constant).",
+                                       min=0, max=1)
+    epsilon: float = option(EPSILON, "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); "
+                            "1e-2 suits very dark data.", min=0, min_open=True)
+    power: float = option(POWER, "p of that weight (eq. 18).", min=0)
+    batch_rays: int = option(TrainConfig.batch_rays, "Rays per training step.", min=1)
+    eval_every_s: float = option(TrainConfig.eval_every_s, "Training seconds between held-out evaluations.",
+                                 min=0, min_open=True, flags=("--eval-every",))
+    checkpoint_every_s: float = option(TrainConfig.checkpoint_every_s, "Training seconds between checkpoints "
+                                       "(an interrupted run resumes from the last).", min=0, min_open=True,
+                                       flags=("--checkpoint-every",))
+    holdout_every: int = option(8, "Hold out every N-th view.", min=2)
+    holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
+    border: int = option(4, "Pixels left out of the loss at each image border.", min=0)
+    eval_views: int = option(3, "Held-out views scored during training (the first N).", min=1)
+    trainer: dict = option({}, "Any other nerf TrainConfig field, e.g. samples_per_ray=64 (repeatable; "
+                           "Python literals).", flags=("--set",), metavar="KEY=VALUE", parse=parse_settings)
 
-    def train_config(self, space, width: int, height: int, snr: float | None = None) -> trainer.TrainConfig:
-        """The trainer's configuration: these options, the field sized for the space, the
-        image and the data's signal-to-noise ratio."""
-        known = {f.name for f in fields(trainer.TrainConfig)}
-        cfg = trainer.TrainConfig(**{k: getattr(self, k) for k in TRAIN_OPTIONS if k in known})
-        return trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
+    def __post_init__(self):
+        super().__post_init__()
+        known, own = {f.name for f in fields(TrainConfig)}, {f.name for f in fields(TrainOptions)}
+        for key in self.trainer:
+            if key not in known:
+                raise RawtoolError(f"--set {key}: not a TrainConfig field; see nerf/config.py")
+            if key in own:
+                raise RawtoolError(f"--set {key}: use --{key.replace('_', '-')}")
+
+    def train_config(self, space, width: int, height: int, snr: float | None) -> TrainConfig:
+        """The trainer's configuration: these options, the field sized for the space, the image
+        and the data's signal-to-noise ratio, then the `trainer` settings."""
+        from nerf import trainer
+
+        shared = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(TrainOptions)}
+        cfg = TrainConfig(**{k: getattr(self, k) for k in shared})
+        cfg = replace(cfg, time_budget=self.time_budget or None)
+        return replace(trainer.sized(cfg, *trainer.field_size(space, width, height, snr)), **self.trainer)
 
 
-def signal_to_noise(frames: torch.Tensor, noise_profile) -> float | None:
+@dataclass
+class TrainOutput(Record):
+    """What `train` hands on: the run's mode and its held-out views (render, eval, defocus)."""
+
+    stage: ClassVar[str] = "train"
+    mode: str
+    holdout: list
+    steps: int
+    heldout_psnr: float | None
+    heldout_reference: str  # what held-out PSNR is measured against
+
+
+def stage_name(mode: str) -> str:
+    """The stage folder of a run: `train` for RawNeRF, `train_ldr` for the LDR baseline (so
+    the two can sit side by side for `rawtool eval`)."""
+    return "train" if mode == "raw" else "train_ldr"
+
+
+def signal_to_noise(frames, noise_profile) -> float | None:
     """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the DNG NoiseProfile (first
     channel's pair); None without one."""
     if not noise_profile:
@@ -72,120 +126,178 @@ def signal_to_noise(frames: torch.Tensor, noise_profile) -> float | None:
     return mean / max(math.sqrt(shot * mean + read), 1e-12)
 
 
-def stage_name(mode: str) -> str:
-    """The stage folder of a run: `train` for RawNeRF, `train_ldr` for the LDR baseline (so
-    the two can sit side by side for `rawtool eval`)."""
-    return "train" if mode == "raw" else "train_ldr"
+# -- reasons: what each decision says, as small pure functions -------------------------------
+def exposure_reason(mode: str, multi_exposure: bool) -> str:
+    if mode == "ldr":
+        return "LDR baseline: targets already tonemapped at one exposure"
+    return ("several shutter speeds: each view rendered at its exposure ratio, per-shutter gains learned (§4.4)"
+            if multi_exposure else "one shutter speed: no exposure scaling")
 
 
-def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
-    """Train on the scene; returns the manifest (resuming an interrupted run of the same options)."""
+def bayer_mask_reason(mode: str, linear: bool) -> str:
+    if mode == "ldr":
+        return "LDR baseline on sRGB images"
+    return "linear DNG: all three channels measured" if linear else "loss on the measured CFA channel only (§6.2)"
+
+
+def saturation_reason(saturated: int) -> str:
+    return f"{saturated} saturated pixels left out of the loss" if saturated else "no saturated pixels: no mask needed"
+
+
+def field_reason(snr: float | None, low_snr: float, settings: dict) -> str:
+    if "resolution" in settings:
+        return "set by --set resolution=…"
+    if snr is None:
+        return "no NoiseProfile: colour at the image's resolution"
+    if snr < low_snr:
+        return f"SNR {snr:.1f} < {low_snr:g}: a coarser colour grid that averages the noise"
+    return f"SNR {snr:.1f}: colour at the image's resolution"
+
+
+def holdout_reason(opts: TrainOptions) -> str:
+    return "named views" if opts.holdout else f"every {opts.holdout_every}th view"
+
+
+@dataclass
+class Prepared:
+    """Everything a training run of the scene needs (see `prepare`)."""
+
+    data: object  # nerf.trainer.TrainData of the training views
+    space: object  # the scene's NDC or contracted space
+    config: TrainConfig
+    evaluate: Callable  # model → mean held-out PSNR (aligned sRGB)
+    names: list
+    train: list  # view indices
+    test: list
+    snr: float | None
+    saturated: int
+    linear: bool
+    multi_exposure: bool
+    layout: str
+    against: str  # what held-out PSNR is measured against
+    noisy_psnr: float | None  # the noisy input's PSNR on the scored held-out views (with a truth)
+
+
+def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
+    """The training data, space, configuration and held-out scoring of a run on the scene."""
+    import torch
+
+    from nerf import trainer
+    from nerf.losses import training_mask
+    from nerf.rays import contracted_space_for, ndc_space_for
+    from nerf.views import render_view
+    from rawtool.raw.align import aligned_srgb_psnr
+    from rawtool.raw.cfa import demosaic_bilinear
+    from rawtool.raw.tonemap import linear_rgb, tonemap
+    from rawtool.stages.views import ground_truth, load_views, split
+
     views = load_views(scene)
-    ingest_m, bounds_m = scene.read_manifest("ingest"), scene.read_manifest("bounds")
     names, frame, cameras, pattern = views.names, views.frames, views.cameras, views.pattern
-    train_idx, test_idx = split(names, opts.holdout_every, opts.holdout)
+    train_idx, test_idx = split(names, opts.holdout_every, list(opts.holdout))
     linear = pattern is None
     h, w = views.bayer.shape[1:3]
     stack = torch.from_numpy(np.stack([views.noisy(i) for i in range(len(names))]))
     sat = torch.from_numpy(np.stack([np.asarray(views.saturated[f["index"]]) for f in frame]))
     if linear:
         sat = sat.any(-1)
-    ratio, shutter, multi_exposure, raw_to_rgb = views.ratio, views.shutter, views.multi_exposure, views.raw_to_rgb
+    ratio, shutter, raw_to_rgb = views.ratio, views.shutter, views.raw_to_rgb
+    raw_mode, multi = opts.mode == "raw", views.multi_exposure
 
-    if opts.mode == "ldr":
-        # The LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure.
-        white = None
-        targets = []
-        for f, img in zip(frame, stack):
-            rgb = linear_rgb(img, pattern, np.asarray(f["raw_to_rgb"])) / f["exposure_ratio"]
-            srgb, white = tonemap(rgb, exposure=white)
-            targets.append(srgb)
-        targets = torch.stack(targets)
-    else:
+    if raw_mode:
         targets = stack
+    else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
+        white, srgb = None, []
+        for f, img in zip(frame, stack):
+            image, white = tonemap(linear_rgb(img, pattern, np.asarray(f["raw_to_rgb"])) / f["exposure_ratio"],
+                                   exposure=white)
+            srgb.append(image)
+        targets = torch.stack(srgb)
 
-    layout = views.layout
-    space = ndc_space_for(cameras, views.near, views.far) if layout == "forward" else contracted_space_for(cameras)
-    use_saturation = bool(sat.any())
-    mask = training_mask(h, w, opts.border, sat if use_saturation else None)
+    space = ndc_space_for(cameras, views.near, views.far) if views.layout == "forward" else contracted_space_for(cameras)
+    mask = training_mask(h, w, opts.border, sat if bool(sat.any()) else None)
     sel = torch.tensor(train_idx)
     data = trainer.TrainData(
         cameras=type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], w, h),
         targets=targets[sel],
         mask=mask[sel] if mask.dim() == 3 else mask,
-        pattern=pattern if (opts.mode == "raw" and not linear) else None,
-        ratio=ratio[sel] if multi_exposure and opts.mode == "raw" else None,
-        shutter=shutter[sel] if multi_exposure and opts.mode == "raw" else None,
+        pattern=pattern if (raw_mode and not linear) else None,
+        ratio=ratio[sel] if multi and raw_mode else None,
+        shutter=shutter[sel] if multi and raw_mode else None,
     )
 
     truths = {i: ground_truth(scene, names[i]) for i in test_idx[: opts.eval_views]}
-    against = "clean ground truth (synth)" if all(t is not None for t in truths.values()) else "noisy held-out frames"
-
-    def reference(i):
-        if truths[i] is not None:
-            return truths[i]
-        x = stack[i]
-        return (x if linear else demosaic_bilinear(x, pattern)).numpy()
+    has_truth = all(t is not None for t in truths.values())
+    noisy_rgb = {i: (stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy() for i in truths}
 
     def evaluate(model) -> float:
         scores = []
-        for i in truths:
+        for i, truth in truths.items():
+            reference = truth if truth is not None else noisy_rgb[i]
             pred = render_view(model, cameras, i, ratio=ratio[i] if data.ratio is not None else None,
                                shutter=shutter[i] if data.shutter is not None else None)
-            if opts.mode == "ldr":
-                truth, _ = tonemap(reference(i) @ raw_to_rgb.T.astype(np.float32) / float(ratio[i]))
-                scores.append(aligned_srgb_psnr(pred, truth.numpy(), None))
+            if raw_mode:
+                scores.append(aligned_srgb_psnr(pred, reference, raw_to_rgb))
             else:
-                scores.append(aligned_srgb_psnr(pred, reference(i), raw_to_rgb))
+                display, _ = tonemap(reference @ raw_to_rgb.T.astype(np.float32) / float(ratio[i]))
+                scores.append(aligned_srgb_psnr(pred, display.numpy(), None))
         return float(np.mean(scores))
 
     snr = signal_to_noise(stack[train_idx], frame[0]["metadata"].get("noise_profile"))
-    train_config = opts.train_config(space, w, h, snr)
-    config = {**asdict(opts), "train_config": asdict(train_config)}
-    upstream = [scene.stage_dir(s) / "manifest.json" for s in ("ingest", "poses", "bounds")]
-    run_key = json.dumps({"config": config, "inputs": [fingerprint(p)["sha256"] for p in upstream]}, sort_keys=True)
+    noisy = [aligned_srgb_psnr(noisy_rgb[i], t, raw_to_rgb) for i, t in truths.items() if t is not None]
+    return Prepared(data, space, opts.train_config(space, w, h, snr), evaluate, names, train_idx, test_idx, snr,
+                    int(sat.sum()), linear, multi, views.layout,
+                    "clean ground truth (synth)" if has_truth else "noisy held-out frames",
+                    float(np.mean(noisy)) if noisy else None)
+
+
+def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
+    """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in
+    SCENE/train/ (SCENE/train_ldr/ with --mode ldr)."""
+    from nerf import trainer
+
+    if opts.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RawtoolError("--device cuda: torch sees no CUDA device here; use --device cpu")
+    p = prepare(scene, opts)
+    data, cfg = p.data, p.config
+    config = {**opts.config(), "train_config": json.loads(json.dumps(asdict(cfg)))}
+    upstream = STAGE.inputs(scene)
+    run_key = json.dumps({"config": config, "inputs": [fingerprint(f)["sha256"] for f in upstream]}, sort_keys=True)
     with StageWriter(scene, stage_name(opts.mode), config, resume_key=run_key) as wr:
         wr.record_inputs(upstream)
-        wr.decide("exposure_scaling", data.ratio is not None,
-                  ingest_m["decisions"]["exposure_scaling"]["why"] if opts.mode == "raw"
-                  else "LDR baseline: targets already tonemapped at one exposure")
-        wr.decide("bayer_mask", data.pattern is not None,
-                  "loss on the measured CFA channel only (§6.2)" if data.pattern is not None
-                  else ("linear DNG: all three channels measured" if linear else "LDR baseline on sRGB images"))
-        wr.decide("saturation_mask", use_saturation,
-                  f"{int(sat.sum())} saturated pixels left out of the loss" if use_saturation
-                  else "no saturated pixels: no mask needed")
-        wr.decide("space", layout, f"{bounds_m['decisions']['normalisation']['why']}")
-        coarse = snr is not None and snr < trainer.LOW_SNR
-        wr.decide("field_resolution", {"colour": list(train_config.resolution),
-                                       "density_ratio": train_config.field_options.get("density_ratio")},
-                  "no NoiseProfile: colour at the image's resolution" if snr is None else
-                  f"SNR {snr:.1f} < {trainer.LOW_SNR:g}: a coarser colour grid that averages the noise" if coarse
-                  else f"SNR {snr:.1f}: colour at the image's resolution")
-        wr.decide("holdout", [names[i] for i in test_idx],
-                  "named views" if opts.holdout else f"every {opts.holdout_every}th view")
-        wr.decide("heldout_reference", against, f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {against}")
+        wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
+        wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
+        wr.decide("saturation_mask", p.saturated > 0, saturation_reason(p.saturated))
+        wr.decide("space", p.layout, "forward-facing: rays in NDC" if p.layout == "forward"
+                  else "360°: the contracted space of mip-NeRF 360")
+        wr.decide("field_resolution", {"colour": list(cfg.resolution),
+                                       "density_ratio": cfg.field_options.get("density_ratio")},
+                  field_reason(p.snr, trainer.LOW_SNR, opts.trainer))
+        wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
+        wr.decide("heldout_reference", p.against,
+                  f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {p.against}")
         resumed = wr.resumed and (wr.dir() / trainer.CHECKPOINT).is_file()
-        bar = _progress_bar(opts, progress)
+        bar = _Bar(opts.steps, "train") if progress else None
         t0 = time.perf_counter()
-        result = trainer.train(data, space, train_config, wr.dir(), evaluate=evaluate,
+        result = trainer.train(data, p.space, cfg, wr.dir(), evaluate=p.evaluate,
                                progress=bar.update if bar else None)
         if bar:
             bar.close()
-        noisy = [aligned_srgb_psnr((stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy(),
-                                   truths[i], raw_to_rgb) for i in truths if truths[i] is not None]
         wr.decide("resumed", resumed, "continued from the checkpoint of an interrupted run" if resumed
                   else "a fresh run")
         wr.timings["train_s"] = round(result.wall_s, 2)
         wr.timings["stage_s"] = round(time.perf_counter() - t0, 2)
         wr.figures.update({
             "steps": result.step, "train_seconds": round(result.wall_s, 1),
-            "heldout_psnr": result.heldout_psnr, "noisy_input_psnr": float(np.mean(noisy)) if noisy else None,
-            "skipped_steps": result.skipped_steps, "train_views": len(train_idx), "test_views": len(test_idx),
+            "heldout_psnr": result.heldout_psnr, "noisy_input_psnr": p.noisy_psnr,
+            "skipped_steps": result.skipped_steps, "train_views": len(p.train), "test_views": len(p.test),
         })
         if result.skipped_steps:
             wr.warn(f"the NaN guard skipped {result.skipped_steps} steps")
-        return wr.commit()
+        return wr.commit(TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr,
+                                     p.against))
 
 
 class _Bar:
@@ -208,5 +320,8 @@ class _Bar:
         self.bar.close()
 
 
-def _progress_bar(opts: TrainOptions, enabled: bool):
-    return _Bar(opts.steps, "train") if enabled else None
+_UPSTREAM = ("ingest", "poses", "bounds")
+STAGE = Stage("train", "RawNeRF (or the LDR baseline) trained on the scene", TrainOptions, run,
+              inputs=manifests_input(*_UPSTREAM), upstream=_UPSTREAM)
+# The LDR baseline's folder: the same declaration, written by `rawtool train --mode ldr`.
+LDR = replace(STAGE, name="train_ldr", summary="the LDR-NeRF baseline, for comparison", command="train --mode ldr")

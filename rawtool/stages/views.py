@@ -17,15 +17,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nerf.rays import Cameras, colmap_camera, make_cameras
+from nerf.rays import Cameras
+from rawtool.cameras import Cameras as PosedCameras
 from rawtool.errors import RawtoolError
 from rawtool.io.images import read_exr
 from rawtool.raw.align import truth_white
 from rawtool.scene import Scene
-
-CAMERA_PARAMS = {"SIMPLE_PINHOLE": ["fx", "cx", "cy"], "PINHOLE": ["fx", "fy", "cx", "cy"],
-                 "SIMPLE_RADIAL": ["fx", "cx", "cy", "k1"], "RADIAL": ["fx", "cx", "cy", "k1", "k2"],
-                 "OPENCV": ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"]}
+from rawtool.stages.bounds import BoundsOutput
+from rawtool.stages.ingest import IngestOutput
 
 
 def split(names: list[str], every: int, named: list[str]) -> tuple[list[int], list[int]]:
@@ -38,17 +37,6 @@ def split(names: list[str], every: int, named: list[str]) -> tuple[list[int], li
     if not train:
         raise RawtoolError("every view is held out; hold out fewer (--holdout-every, --holdout)")
     return train, test
-
-
-def posed_cameras(poses: dict, views: list[dict], width: int, height: int) -> Cameras:
-    """The cameras of `views` (entries of poses/cameras.json) at `width`×`height` pixels."""
-    cam = poses["camera"]
-    intr, dist = colmap_camera(cam["model"], [cam[p] for p in CAMERA_PARAMS[cam["model"]]])
-    # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
-    sx, sy = width / cam["width"], height / cam["height"]
-    intr = [intr[0] * sx, intr[1] * sy, intr[2] * sx, intr[3] * sy]
-    c2w = np.stack([np.asarray(v["c2w"]) for v in views])
-    return make_cameras(c2w, np.tile(intr, (len(views), 1)), width, height, np.tile(dist, (len(views), 1)))
 
 
 def ground_truth(scene: Scene, name: str) -> np.ndarray | None:
@@ -106,27 +94,29 @@ class PosedViews:
 
 def load_views(scene: Scene) -> PosedViews:
     """The posed views of an ingested, posed and bounded scene."""
-    bayer, saturated, frames, ingest_m = scene.load_ingest()
+    bayer, saturated, frames, _ = scene.load_ingest()
     scene.require("poses")
     scene.require("bounds")
-    poses = json.loads(scene.artifact("poses", "cameras").read_text())
-    bounds = json.loads(scene.artifact("bounds", "bounds").read_text())
+    path = scene.artifact("poses", "cameras")
+    posed = PosedCameras.from_json(json.loads(path.read_text()), path)
+    limits = BoundsOutput.read(scene)
     by_name = {f["name"]: f for f in frames}
-    views = [v for v in poses["views"] if v["name"] in by_name]
-    if len(views) < 2:
-        raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: fewer than 2 posed views match "
+    names = [n for n in posed.names if n in by_name]
+    if len(names) < 2:
+        raise RawtoolError(f"{path}: fewer than 2 posed views match "
                            f"the ingested frames; rerun `rawtool poses {scene.root}`")
-    names = [v["name"] for v in views]
     records = [by_name[n] for n in names]
     h, w = bayer.shape[1:3]
     linear = bayer.ndim == 4
+    # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
+    cameras = posed.select(names).scaled(w, h).to_nerf()
     return PosedViews(
-        names=names, frames=records, cameras=posed_cameras(poses, views, w, h), bayer=bayer,
+        names=names, frames=records, cameras=cameras, bayer=bayer,
         saturated=saturated,
         pattern=None if linear else tuple(map(tuple, records[0]["metadata"]["cfa_pattern"])),
         raw_to_rgb=np.asarray(records[0]["raw_to_rgb"], dtype=np.float32),
-        multi_exposure=bool(ingest_m["decisions"]["exposure_scaling"]["value"]),
-        layout=bounds["normalisation"]["layout"], near=bounds["scene"]["near"], far=bounds["scene"]["far"],
+        multi_exposure=IngestOutput.read(scene).exposure_scaling,
+        layout=limits.layout, near=limits.near, far=limits.far,
     )
 
 
@@ -149,14 +139,16 @@ class TrainedRun:
 
 def trained_run(scene: Scene, views: PosedViews, stage: str = "train") -> TrainedRun:
     """The run of `stage`: its manifest, checkpoint and split (a one-line error when missing)."""
+    from rawtool.stages.train import TrainOutput
+
     m = scene.require(stage)
+    record = TrainOutput.read(scene, stage)
     checkpoint = scene.artifact(stage, "checkpoint")
     if not checkpoint.is_file():
         raise RawtoolError(f"{checkpoint}: missing; rerun `rawtool train {scene.root}`")
-    held = m["decisions"]["holdout"]["value"]
-    test = [views.names.index(n) for n in held if n in views.names]
+    test = [views.names.index(n) for n in record.holdout if n in views.names]
     train = [i for i in range(len(views.names)) if i not in set(test)]
-    return TrainedRun(stage, m, checkpoint, m["config"].get("mode", "raw"), train, test)
+    return TrainedRun(stage, m, checkpoint, record.mode, train, test)
 
 
 def load_trained(scene: Scene, stage: str = "train") -> tuple[PosedViews, TrainedRun]:
@@ -165,3 +157,11 @@ def load_trained(scene: Scene, stage: str = "train") -> tuple[PosedViews, Traine
     scene.require(stage)
     views = load_views(scene)
     return views, trained_run(scene, views, stage)
+
+
+def check_device(device: str) -> None:
+    """A one-line error when `--device cuda` is asked for where torch sees no GPU."""
+    import torch
+
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RawtoolError("--device cuda: torch sees no CUDA device here; use --device cpu")
