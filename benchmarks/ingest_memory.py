@@ -11,7 +11,6 @@ import argparse
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +35,18 @@ def write_frames(raw_dir: Path, n: int) -> None:
     rng = np.random.default_rng(0)
     dn = rng.integers(528, 4095, (3024, 4032), dtype=np.uint16)
     for i in range(n):
-        write_dng(raw_dir / f"f{i:03d}.dng", dn, cfa_pattern=parse_cfa("RGGB"), black_level=528,
-                  white_level=4095, as_shot_neutral=neutral_for_d65(COLOR_MATRIX_D65),
-                  color_matrix1=COLOR_MATRIX_A, color_matrix2=COLOR_MATRIX_D65,
-                  exposure_time=1 / 60 if i % 2 else 1 / 240, iso=800)
+        write_dng(
+            raw_dir / f"f{i:03d}.dng",
+            dn,
+            cfa_pattern=parse_cfa("RGGB"),
+            black_level=528,
+            white_level=4095,
+            as_shot_neutral=neutral_for_d65(COLOR_MATRIX_D65),
+            color_matrix1=COLOR_MATRIX_A,
+            color_matrix2=COLOR_MATRIX_D65,
+            exposure_time=1 / 60 if i % 2 else 1 / 240,
+            iso=800,
+        )
 
 
 def main():
@@ -52,8 +59,12 @@ def main():
         for n in args.frames:
             scene = Path(tmp) / f"s{n}"
             write_frames(scene / "raw", n)
-            out = subprocess.run([sys.executable, "-c", CHILD, str(scene), "1" if args.bin else "0"],
-                                 capture_output=True, text=True, check=True).stdout.split()
+            out = subprocess.run(
+                [sys.executable, "-c", CHILD, str(scene), "1" if args.bin else "0"],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.split()
             seconds, rss = float(out[0]), float(out[1])
             print(f"{n:6d}  {seconds:7.2f}  {seconds / n:7.3f}  {rss:10.0f}")
 

@@ -50,9 +50,15 @@ def make_scene(root: Path, preset: str) -> Scene:
 def field_throughput(n: int = 100_000, repeats: int = 3) -> None:
     """Samples/s of forward + backward for each encoder (density: 1 channel; colour: features)."""
     from nerf.fields import make_encoder
+
     points = torch.rand(n, 3) * 2 - 1
-    configs = [("grid", (128, 96, 64), 1), ("vm", (256, 192, 128), 8), ("grid", (256, 192, 128), 12),
-               ("vm", (256, 192, 128), 16), ("hash", (512, 512, 512), 16)]
+    configs = [
+        ("grid", (128, 96, 64), 1),
+        ("vm", (256, 192, 128), 8),
+        ("grid", (256, 192, 128), 12),
+        ("vm", (256, 192, 128), 16),
+        ("hash", (512, 512, 512), 16),
+    ]
     for name, res, components in configs:
         encoder = make_encoder(name, res, components)
         encoder(points).sum().backward()
@@ -86,8 +92,13 @@ def main():
     ap.add_argument("--budget", type=float, default=180.0, help="training seconds")
     ap.add_argument("--eval-every", type=float, default=30.0, help="training seconds between held-out evaluations")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="train options or TrainConfig fields, as `rawtool train --set`")
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="train options or TrainConfig fields, as `rawtool train --set`",
+    )
     ap.add_argument("--no-train", action="store_true", help="only --fields")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -100,35 +111,48 @@ def main():
         scene = make_scene(args.scene or Path(tmp) / args.preset, args.preset)
         settings = train.parse_settings(args.set)
         own = {k: settings.pop(k) for k in list(settings) if k in train.TrainOptions.__dataclass_fields__}
-        opts = train.TrainOptions(**{"steps": 10**9, "time_budget": args.budget, "eval_every_s": args.eval_every,
-                                     **own, "trainer": settings})
+        opts = train.TrainOptions(
+            **{"steps": 10**9, "time_budget": args.budget, "eval_every_s": args.eval_every, **own, "trainer": settings}
+        )
         t0 = time.perf_counter()
         m = train.run(scene, opts, progress=False)
         f, d = m["figures"], m["decisions"]
-        print(f"scene {scene.root}: {f['train_views']} training views, {f['test_views']} held out; "
-              f"noisy input: {f['noisy_input_psnr']:.2f} dB; field {d['field_resolution']['value']} "
-              f"({d['field_resolution']['why']})")
+        print(
+            f"scene {scene.root}: {f['train_views']} training views, {f['test_views']} held out; "
+            f"noisy input: {f['noisy_input_psnr']:.2f} dB; field {d['field_resolution']['value']} "
+            f"({d['field_resolution']['why']})"
+        )
         with open(scene.artifact("train", "metrics"), newline="") as fh:
             rows = list(csv.DictReader(fh))
         for r in rows:
             if r["heldout_psnr"]:
-                print(f"  step {r['step']:>6}  {float(r['wall_s']):7.1f} s  held-out {r['heldout_psnr']} dB"
-                      f"  train {r['train_psnr']} dB  samples/ray {r['samples_per_ray']}  occupied {r['occupied']}")
-        print(f"trained {f['steps']} steps in {f['train_seconds']:.1f} s of training "
-              f"({time.perf_counter() - t0:.1f} s with evaluations), {f['skipped_steps']} skipped; "
-              f"held-out {f['heldout_psnr']:.2f} dB; {load_average()}")
+                print(
+                    f"  step {r['step']:>6}  {float(r['wall_s']):7.1f} s  held-out {r['heldout_psnr']} dB"
+                    f"  train {r['train_psnr']} dB  samples/ray {r['samples_per_ray']}  occupied {r['occupied']}"
+                )
+        print(
+            f"trained {f['steps']} steps in {f['train_seconds']:.1f} s of training "
+            f"({time.perf_counter() - t0:.1f} s with evaluations), {f['skipped_steps']} skipped; "
+            f"held-out {f['heldout_psnr']:.2f} dB; {load_average()}"
+        )
         per_ray = np.mean([float(r["samples_per_ray"]) for r in rows])
         cfg = m["config"]["train_config"]
         rays_per_s = f["steps"] * cfg["batch_rays"] / f["train_seconds"]
-        print(f"throughput: {rays_per_s:.0f} rays/s, {rays_per_s * per_ray:.0f} samples/s "
-              f"({per_ray:.1f} samples of nonzero weight per ray, mean over the run)")
+        print(
+            f"throughput: {rays_per_s:.0f} rays/s, {rays_per_s * per_ray:.0f} samples/s "
+            f"({per_ray:.1f} samples of nonzero weight per ray, mean over the run)"
+        )
         from nerf.trainer import load_model
 
         model = load_model(scene.artifact("train", "checkpoint"))
         if model.exposure is not None:
             truth = json.loads(scene.artifact("synth", "cameras").read_text())["views"]
-            print("learned exposure gains per shutter:", model.exposure.gains().detach().numpy().round(4).tolist(),
-                  "true:", sorted({tuple(v["miscalibration"]) for v in truth}))
+            print(
+                "learned exposure gains per shutter:",
+                model.exposure.gains().detach().numpy().round(4).tolist(),
+                "true:",
+                sorted({tuple(v["miscalibration"]) for v in truth}),
+            )
         print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

@@ -66,9 +66,18 @@ def write_frame(path: Path) -> None:
     yy, xx = np.mgrid[0:h, 0:w]
     scene = 0.3 + 0.25 * np.sin(xx / 180.0) * np.cos(yy / 240.0)
     dn = np.clip(528 + (scene + 0.02 * rng.standard_normal((h, w))) * (4095 - 528), 0, 4095).astype(np.uint16)
-    write_dng(path, dn, cfa_pattern=parse_cfa("RGGB"), black_level=np.full((2, 2), 528.0), white_level=4095,
-              as_shot_neutral=neutral_for_d65(COLOR_MATRIX_D65), color_matrix1=COLOR_MATRIX_A,
-              color_matrix2=COLOR_MATRIX_D65, exposure_time=1 / 60, iso=100)
+    write_dng(
+        path,
+        dn,
+        cfa_pattern=parse_cfa("RGGB"),
+        black_level=np.full((2, 2), 528.0),
+        white_level=4095,
+        as_shot_neutral=neutral_for_d65(COLOR_MATRIX_D65),
+        color_matrix1=COLOR_MATRIX_A,
+        color_matrix2=COLOR_MATRIX_D65,
+        exposure_time=1 / 60,
+        iso=100,
+    )
 
 
 def timed(cmd) -> tuple[float, str]:
@@ -80,8 +89,7 @@ def timed(cmd) -> tuple[float, str]:
 
 def top_imports(cmd, n: int = 12) -> list[tuple[float, str]]:
     """The `n` slowest imports directly under the top level (cumulative seconds) of `cmd`."""
-    err = subprocess.run([sys.executable, "-X", "importtime", *cmd], capture_output=True, text=True,
-                         check=True).stderr
+    err = subprocess.run([sys.executable, "-X", "importtime", *cmd], capture_output=True, text=True, check=True).stderr
     rows = []
     for line in err.splitlines():
         fields = line.split("|")
@@ -96,8 +104,9 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--bits", type=int, choices=(8, 16), default=8)
-    ap.add_argument("--imageio-level", type=int, default=-1,
-                    help="zlib level of imageio's PNG (default: imageio's own, 6)")
+    ap.add_argument(
+        "--imageio-level", type=int, default=-1, help="zlib level of imageio's PNG (default: imageio's own, 6)"
+    )
     ap.add_argument("--importtime", action="store_true", help="Also list the rawtool process's slowest imports.")
     ap.add_argument("--keep", type=Path, help="Write the DNG and PNGs here (kept) instead of a temp folder.")
     args = ap.parse_args()
@@ -109,8 +118,15 @@ def main():
         if not dng.is_file():
             write_frame(dng)
         ours = [rawtool, "tonemap", str(dng), "-o", str(folder / "rawtool.png"), "--bits", str(args.bits)]
-        theirs = [sys.executable, "-c", RAWPY, str(dng), str(folder / "rawpy.png"), str(args.bits),
-                  str(args.imageio_level)]
+        theirs = [
+            sys.executable,
+            "-c",
+            RAWPY,
+            str(dng),
+            str(folder / "rawpy.png"),
+            str(args.bits),
+            str(args.imageio_level),
+        ]
         timed(ours), timed(theirs)  # warm the page cache and the kernels' build cache
         load_before = os.getloadavg()
         times, split = {"rawtool": [], "rawpy": []}, []
@@ -119,21 +135,30 @@ def main():
             wall, out = timed(theirs)
             times["rawpy"].append(wall)
             split.append([float(v) for v in out.split()])
-            print(f"run {i + 1}: rawtool {times['rawtool'][-1]:.3f} s   rawpy+imageio {wall:.3f} s "
-                  f"(decode + postprocess {split[-1][0]:.3f} s, PNG {split[-1][1]:.3f} s)", flush=True)
+            print(
+                f"run {i + 1}: rawtool {times['rawtool'][-1]:.3f} s   rawpy+imageio {wall:.3f} s "
+                f"(decode + postprocess {split[-1][0]:.3f} s, PNG {split[-1][1]:.3f} s)",
+                flush=True,
+            )
         load_after = os.getloadavg()
         ours_s, theirs_s = statistics.median(times["rawtool"]), statistics.median(times["rawpy"])
         sizes = {k: (folder / f"{k}.png").stat().st_size / 2**20 for k in times}
-        print(f"12 MP DNG → {args.bits}-bit PNG, fresh processes, alternating, median of {args.runs}, "
-              f"{os.cpu_count()} CPUs")
+        print(
+            f"12 MP DNG → {args.bits}-bit PNG, fresh processes, alternating, median of {args.runs}, "
+            f"{os.cpu_count()} CPUs"
+        )
         print(f"  rawtool tonemap:            {ours_s:.3f} s   (PNG {sizes['rawtool']:.1f} MiB)")
         level = "imageio's default" if args.imageio_level < 0 else f"compress_level={args.imageio_level}"
-        print(f"  rawpy postprocess + imageio: {theirs_s:.3f} s   (PNG {sizes['rawpy']:.1f} MiB, {level}; in the "
-              f"process: decode + postprocess {statistics.median(s[0] for s in split):.3f} s, "
-              f"PNG {statistics.median(s[1] for s in split):.3f} s)")
+        print(
+            f"  rawpy postprocess + imageio: {theirs_s:.3f} s   (PNG {sizes['rawpy']:.1f} MiB, {level}; in the "
+            f"process: decode + postprocess {statistics.median(s[0] for s in split):.3f} s, "
+            f"PNG {statistics.median(s[1] for s in split):.3f} s)"
+        )
         print(f"  ratio rawtool / rawpy:      {ours_s / theirs_s:.2f}")
-        print(f"  load average (1, 5, 15 min) before {tuple(round(v, 2) for v in load_before)}, "
-              f"after {tuple(round(v, 2) for v in load_after)}")
+        print(
+            f"  load average (1, 5, 15 min) before {tuple(round(v, 2) for v in load_before)}, "
+            f"after {tuple(round(v, 2) for v in load_after)}"
+        )
         probe = subprocess.run([sys.executable, "-c", PROBE, *ours], capture_output=True, text=True, check=True)
         print(f"  rawtool process: {probe.stderr.strip().splitlines()[-1]}")
         if args.importtime:

@@ -9,8 +9,6 @@ call, which loads them, is reported apart); its torch path (no C compiler) is ti
     python benchmarks/tonemap_speed.py [--runs 5] [--threads 1,2]
 """
 
-import rawtool  # noqa: F401  (first: it sets OpenMP's wait policy before torch loads)
-
 import argparse
 import statistics
 import subprocess
@@ -23,13 +21,13 @@ import numpy as np
 import rawpy
 import torch
 
+import rawtool  # noqa: F401  (first: it sets OpenMP's wait policy before torch loads)
 from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
+from rawtool.raw.colour import neutral_for_d65, raw_to_rgb_matrix
 from rawtool.raw.kernels import native_kernels
-from rawtool.raw.colour import raw_to_rgb_matrix
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
-from rawtool.raw.colour import neutral_for_d65
 
 
 def median_times(fns, runs):
@@ -71,13 +69,29 @@ def main():
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frame.dng"
-        write_dng(path, dn, cfa_pattern=pattern, black_level=black, white_level=4095, as_shot_neutral=neutral,
-                  color_matrix1=COLOR_MATRIX_A, color_matrix2=COLOR_MATRIX_D65, exposure_time=1 / 60, iso=100)
+        write_dng(
+            path,
+            dn,
+            cfa_pattern=pattern,
+            black_level=black,
+            white_level=4095,
+            as_shot_neutral=neutral,
+            color_matrix1=COLOR_MATRIX_A,
+            color_matrix2=COLOR_MATRIX_D65,
+            exposure_time=1 / 60,
+            iso=100,
+        )
         raw = rawpy.imread(str(path))
 
         def libraw():
-            return raw.postprocess(demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR, no_auto_bright=True,
-                                   output_bps=16, use_camera_wb=True, gamma=(2.4, 12.92), user_flip=0)
+            return raw.postprocess(
+                demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR,
+                no_auto_bright=True,
+                output_bps=16,
+                use_camera_wb=True,
+                gamma=(2.4, 12.92),
+                user_flip=0,
+            )
 
         t0 = time.perf_counter()
         fast = ours()
@@ -89,12 +103,16 @@ def main():
             (t_torch,) = median_times([ours], torch_runs)
             code_diff = int(np.abs(fast.astype(np.int32) - ours().astype(np.int32)).max())
     print(f"12 MP ({w}×{h}) Bayer frame → 16-bit sRGB, {args.threads} threads, median of {args.runs} runs")
-    print(f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s   C kernels; the first call, which loads them, "
-          f"took {t_first:.3f} s")
+    print(
+        f"  rawtool (§4.3 steps 3-9): {t_ours:.3f} s   C kernels; the first call, which loads them, "
+        f"took {t_first:.3f} s"
+    )
     print(f"  LibRaw postprocess:       {t_libraw:.3f} s")
     print(f"  ratio LibRaw / rawtool:   {t_libraw / t_ours:.2f}×")
-    print(f"  rawtool torch path (no C compiler): {t_torch:.3f} s, median of {torch_runs}; "
-          f"largest difference from the C kernels' image: {code_diff} code value(s)")
+    print(
+        f"  rawtool torch path (no C compiler): {t_torch:.3f} s, median of {torch_runs}; "
+        f"largest difference from the C kernels' image: {code_diff} code value(s)"
+    )
 
 
 if __name__ == "__main__":

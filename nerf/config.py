@@ -1,7 +1,8 @@
 """The training run's options as plain data (no torch import: the command line reads the
 defaults from here, so `rawtool train --help` and `rawtool status` start fast)."""
 
-from dataclasses import dataclass, field as dataclass_field
+from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 
 # ε and p of the reweighted loss's weight (sg(ŷ) + ε)^-p (supplement eq. 18).
 EPSILON = 1e-3
@@ -13,7 +14,9 @@ class TrainConfig:
     """Every option of a training run (defaults: the fast CPU configuration for RawNeRF)."""
 
     steps: int = 3000
-    time_budget: float | None = 150.0  # seconds of training; the schedule then ends with the budget (None, 0: steps only)
+    time_budget: float | None = (
+        150.0  # seconds of training; the schedule then ends with the budget (None, 0: steps only)
+    )
     batch_rays: int = 2048
     seed: int = 0
     device: str = "cpu"

@@ -49,7 +49,7 @@ def bayer_one_hot(pattern, row, col):
 def border_mask(height: int, width: int, border: int = 4):
     """(H, W) bool, False within `border` pixels of the edges (§6.2's 4-pixel border mask)."""
     m = torch.zeros(height, width, dtype=torch.bool)
-    m[border:height - border, border:width - border] = True
+    m[border : height - border, border : width - border] = True
     return m
 
 

@@ -21,8 +21,14 @@ TRANSMITTANCE_THRESHOLD = 1e-4
 
 
 class RadianceModel(torch.nn.Module):
-    def __init__(self, space, field, occupancy: OccupancyGrid, exposure: ExposureCorrection | None = None,
-                 samples_per_ray: int = 64):
+    def __init__(
+        self,
+        space,
+        field,
+        occupancy: OccupancyGrid,
+        exposure: ExposureCorrection | None = None,
+        samples_per_ray: int = 64,
+    ):
         super().__init__()
         self.space = space
         self.field = field
@@ -48,8 +54,9 @@ class RadianceModel(torch.nn.Module):
         order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
         return subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
 
-    def render_rays(self, origins, dirs, ratio=None, shutter=None, randomized: bool = False,
-                    generator=None) -> Rendered:
+    def render_rays(
+        self, origins, dirs, ratio=None, shutter=None, randomized: bool = False, generator=None
+    ) -> Rendered:
         """Render rays; `ratio`/`shutter` apply the image's exposure (None: the reference's).
         Randomized: one uniform point per fine interval (stratified), else midpoints."""
         n, device = len(origins), origins.device
@@ -98,11 +105,15 @@ class RadianceModel(torch.nn.Module):
         device): dict of rgb (B, 3), opacity (B,), depth (B,) in u, on that device."""
         parts = []
         device = self.occupancy.density.device
-        move = (lambda x: None if x is None else x.to(device))  # noqa: E731
+        move = lambda x: None if x is None else x.to(device)  # noqa: E731
         for i in range(0, len(origins), chunk):
             sl = slice(i, i + chunk)
-            out = self.render_rays(move(origins[sl]), move(dirs[sl]), move(None if ratio is None else ratio[sl]),
-                                   move(None if shutter is None else shutter[sl]))
+            out = self.render_rays(
+                move(origins[sl]),
+                move(dirs[sl]),
+                move(None if ratio is None else ratio[sl]),
+                move(None if shutter is None else shutter[sl]),
+            )
             parts.append((out.rgb, out.opacity, out.depth))
         rgb, opacity, depth = (torch.cat(p) for p in zip(*parts))
         return {"rgb": rgb, "opacity": opacity, "depth": depth}

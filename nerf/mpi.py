@@ -84,8 +84,9 @@ def translate_bilinear(images: torch.Tensor, shift) -> torch.Tensor:
     return top * (1 - fy)[:, None] + bottom * fy[:, None]
 
 
-def defocus(colour: torch.Tensor, alpha: torch.Tensor, i_focus: float, delta_r: float,
-            delta_d=(0.0, 0.0)) -> torch.Tensor:
+def defocus(
+    colour: torch.Tensor, alpha: torch.Tensor, i_focus: float, delta_r: float, delta_d=(0.0, 0.0)
+) -> torch.Tensor:
     """Algorithm 1: blur each plane by a disc of radius Δr·|i - i_focus|, shift it by Δd·i,
     composite back to front over the result. Colour is premultiplied by alpha before the
     blur, so the accumulation adds it without another alpha factor. Returns H×W×3.
@@ -124,8 +125,7 @@ def u_at_depth(space, rays, depth: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def bake_mpi(space, density_fn, colour_fn, origins, dirs, near: float, far: float, n: int,
-             samples_per_plane: int = 4):
+def bake_mpi(space, density_fn, colour_fn, origins, dirs, near: float, far: float, n: int, samples_per_plane: int = 4):
     """MPI planes of a radiance field along rays of one camera (B rays, `dirs` with camera-z 1).
 
     Plane depths are camera z-depths linear in disparity between `near` and `far`. A depth z
@@ -172,8 +172,9 @@ def model_fields(model):
 
 
 @torch.no_grad()
-def bake_model_mpi(model, cameras, index: int, near: float, far: float, n: int, samples_per_plane: int = 4,
-                   chunk: int = 4096):
+def bake_model_mpi(
+    model, cameras, index: int, near: float, far: float, n: int, samples_per_plane: int = 4, chunk: int = 4096
+):
     """`bake_mpi` of a trained model through every pixel of camera `index`, `chunk` rays at a
     time: colour (n, H, W, 3) at the reference exposure and alpha (n, H, W)."""
     h, w = cameras.height, cameras.width

@@ -41,8 +41,9 @@ class Cameras:
         return self.c2w.shape[0]
 
     def to(self, device) -> "Cameras":
-        return Cameras(self.c2w.to(device), self.intrinsics.to(device), self.distortion.to(device),
-                       self.width, self.height)
+        return Cameras(
+            self.c2w.to(device), self.intrinsics.to(device), self.distortion.to(device), self.width, self.height
+        )
 
 
 def make_cameras(c2w, intrinsics, width: int, height: int, distortion=None) -> Cameras:
@@ -155,11 +156,15 @@ class NDCSpace:
         fx, fy, cx, cy = self.intrinsics
         ax, ay = 2 * fx / self.width, 2 * fy / self.height
         bx, by = 2 * cx / self.width - 1, 2 * cy / self.height - 1
-        o_ndc = torch.stack([ax * o[:, 0] / o[:, 2] + bx, ay * o[:, 1] / o[:, 2] + by,
-                             1 - 2 * self.near / o[:, 2]], -1)
-        d_ndc = torch.stack([ax * (d[:, 0] / d_z - o[:, 0] / o[:, 2]),
-                             ay * (d[:, 1] / d_z - o[:, 1] / o[:, 2]),
-                             2 * self.near / o[:, 2]], -1)
+        o_ndc = torch.stack([ax * o[:, 0] / o[:, 2] + bx, ay * o[:, 1] / o[:, 2] + by, 1 - 2 * self.near / o[:, 2]], -1)
+        d_ndc = torch.stack(
+            [
+                ax * (d[:, 0] / d_z - o[:, 0] / o[:, 2]),
+                ay * (d[:, 1] / d_z - o[:, 1] / o[:, 2]),
+                2 * self.near / o[:, 2],
+            ],
+            -1,
+        )
         return o_ndc, d_ndc
 
     def s_of_u(self, u):
@@ -188,9 +193,17 @@ class NDCSpace:
         return self.near / (1 - self.s_of_u(u)).clamp_min(1e-9)
 
     def to_dict(self) -> dict:
-        return {"kind": "ndc", "w2c": self.w2c.tolist(), "intrinsics": list(self.intrinsics),
-                "width": self.width, "height": self.height, "near": self.near,
-                "z_near": self.z_near, "z_far": self.z_far, "margin": self.margin}
+        return {
+            "kind": "ndc",
+            "w2c": self.w2c.tolist(),
+            "intrinsics": list(self.intrinsics),
+            "width": self.width,
+            "height": self.height,
+            "near": self.near,
+            "z_near": self.z_near,
+            "z_far": self.z_far,
+            "margin": self.margin,
+        }
 
 
 def ndc_space_for(cameras: Cameras, z_near: float, z_far: float, near_fraction: float = 0.75) -> NDCSpace:
@@ -198,8 +211,15 @@ def ndc_space_for(cameras: Cameras, z_near: float, z_far: float, near_fraction: 
     `near_fraction` × `z_near` (LLFF), with the margin that fits every camera's frustum
     between `z_near` and `z_far` (reference depths)."""
     ref = average_pose(cameras.c2w)
-    space = NDCSpace(torch.linalg.inv(ref), tuple(cameras.intrinsics[0].tolist()), cameras.width,
-                     cameras.height, near_fraction * z_near, z_near, z_far)
+    space = NDCSpace(
+        torch.linalg.inv(ref),
+        tuple(cameras.intrinsics[0].tolist()),
+        cameras.width,
+        cameras.height,
+        near_fraction * z_near,
+        z_near,
+        z_far,
+    )
     corners_u = torch.tensor([0.0, cameras.width, 0.0, cameras.width])
     corners_v = torch.tensor([0.0, 0.0, cameras.height, cameras.height])
     n = len(cameras)
@@ -274,8 +294,13 @@ class ContractedSpace:
         return self.t_of_u(u) * self.radius
 
     def to_dict(self) -> dict:
-        return {"kind": "contracted", "centre": self.centre.tolist(), "radius": self.radius,
-                "t_near": self.t_near, "t_far": self.t_far}
+        return {
+            "kind": "contracted",
+            "centre": self.centre.tolist(),
+            "radius": self.radius,
+            "t_near": self.t_near,
+            "t_far": self.t_far,
+        }
 
 
 def contracted_space_for(cameras: Cameras, t_near: float = 0.05) -> ContractedSpace:
@@ -290,6 +315,14 @@ def contracted_space_for(cameras: Cameras, t_near: float = 0.05) -> ContractedSp
 def space_from_dict(d: dict):
     """The space written by `to_dict`."""
     if d["kind"] == "ndc":
-        return NDCSpace(torch.tensor(d["w2c"]), tuple(d["intrinsics"]), d["width"], d["height"],
-                        d["near"], d["z_near"], d["z_far"], d["margin"])
+        return NDCSpace(
+            torch.tensor(d["w2c"]),
+            tuple(d["intrinsics"]),
+            d["width"],
+            d["height"],
+            d["near"],
+            d["z_near"],
+            d["z_far"],
+            d["margin"],
+        )
     return ContractedSpace(torch.tensor(d["centre"]), d["radius"], d["t_near"], d["t_far"])

@@ -9,8 +9,8 @@ per image: `ratio` = t_i / t_max and `shutter` = index of its shutter speed amon
 distinct ones (`exposure`); both None for LDR targets.
 
 Progress p ∈ [0, 1] drives the learning rate and the regulariser's annealing:
-p = max(step / steps, train_seconds / time_budget); growth and occupancy updates go by step. Training seconds exclude held-out
-evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
+p = max(step / steps, train_seconds / time_budget); growth and occupancy updates go by step.
+Training seconds exclude held-out evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
 step-limited run is bit-reproducible for a seed, a time-limited one is not.
 Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename) and
 `metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
@@ -24,7 +24,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, field as dataclass_field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -40,8 +40,17 @@ from nerf.sampling import OccupancyGrid
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
-METRIC_COLUMNS = ("step", "wall_s", "loss", "train_psnr", "heldout_psnr", "lr", "samples_per_ray", "occupied",
-                  "skipped_steps")
+METRIC_COLUMNS = (
+    "step",
+    "wall_s",
+    "loss",
+    "train_psnr",
+    "heldout_psnr",
+    "lr",
+    "samples_per_ray",
+    "occupied",
+    "skipped_steps",
+)
 
 
 @dataclass
@@ -131,8 +140,12 @@ def field_size(space, width: int, height: int, snr: float | None = None, longest
 def sized(cfg: TrainConfig, resolution, density_ratio=0.5) -> TrainConfig:
     """`cfg` with the final colour `resolution`, an initial one at half of it (coarse-to-fine)
     and the density grid at `density_ratio` × the colour's."""
-    return replace(cfg, resolution=tuple(resolution), initial_resolution=tuple(max(2, r // 2) for r in resolution),
-                   field_options={**cfg.field_options, "density_ratio": density_ratio})
+    return replace(
+        cfg,
+        resolution=tuple(resolution),
+        initial_resolution=tuple(max(2, r // 2) for r in resolution),
+        field_options={**cfg.field_options, "density_ratio": density_ratio},
+    )
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
@@ -140,10 +153,15 @@ def regulariser_weight(cfg: TrainConfig, p: float) -> float:
     return cfg.regulariser_weight * ramp
 
 
-def build_model(cfg: TrainConfig, space, n_shutters: int, reference_shutter: int, resolution=None,
-                generator=None) -> RadianceModel:
-    options = {"density": cfg.density_encoder, "colour": cfg.colour_encoder,
-               "colour_activation": "exp" if cfg.mode == "raw" else "sigmoid", **cfg.field_options}
+def build_model(
+    cfg: TrainConfig, space, n_shutters: int, reference_shutter: int, resolution=None, generator=None
+) -> RadianceModel:
+    options = {
+        "density": cfg.density_encoder,
+        "colour": cfg.colour_encoder,
+        "colour_activation": "exp" if cfg.mode == "raw" else "sigmoid",
+        **cfg.field_options,
+    }
     if resolution is None:
         resolution = cfg.initial_resolution if cfg.growth else cfg.resolution
     field_ = make_field(tuple(resolution), generator=generator, **options)
@@ -154,8 +172,9 @@ def build_model(cfg: TrainConfig, space, n_shutters: int, reference_shutter: int
 
 def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
     """The mean target value at the reference exposure (target / ratio) over random pixels."""
-    flat = torch.randint(0, data.targets.shape[0] * data.cameras.height * data.cameras.width, (samples,),
-                         generator=generator)
+    flat = torch.randint(
+        0, data.targets.shape[0] * data.cameras.height * data.cameras.width, (samples,), generator=generator
+    )
     values = data.targets.reshape(len(data.targets), -1)
     image, pixel = flat // values.shape[1], flat % values.shape[1]
     level = data.targets.reshape(-1, 3)[flat].float().mean(-1) if data.targets.dim() == 4 else values[image, pixel]
@@ -194,7 +213,7 @@ def sample_batch(data: TrainData, n: int, generator, device):
         channel_mask = torch.ones_like(target)
     ratio = None if data.ratio is None else data.ratio[image].float()
     shutter = None if data.shutter is None else data.shutter[image].long()
-    move = (lambda x: None if x is None else x.to(device))  # noqa: E731
+    move = lambda x: None if x is None else x.to(device)  # noqa: E731
     return tuple(move(x) for x in (origins, dirs, target, channel_mask, ratio, shutter))
 
 
@@ -243,8 +262,9 @@ def load_model(path, device: str = "cpu") -> RadianceModel:
     """The model of a checkpoint, ready to render."""
     state = torch.load(path, map_location=device, weights_only=False)
     cfg = TrainConfig(**{**state["config"], "device": device})
-    model = build_model(cfg, space_from_dict(state["space"]), state["n_shutters"], state["reference_shutter"],
-                        state["resolution"])
+    model = build_model(
+        cfg, space_from_dict(state["space"]), state["n_shutters"], state["reference_shutter"], state["resolution"]
+    )
     model.load_state_dict(state["model"])
     return model
 
@@ -276,15 +296,22 @@ class MetricsLog:
 
 def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
     n = max(totals["count"], 1)
-    return {"step": step, "wall_s": f"{seconds:.3f}", "loss": f"{totals['loss'] / n:.6g}",
-            "train_psnr": f"{mse_to_psnr(totals['mse'] / n):.3f}",
-            "heldout_psnr": "" if heldout is None else f"{heldout:.3f}", "lr": f"{lr:.4g}",
-            "samples_per_ray": f"{totals['samples'] / n:.2f}", "occupied": f"{occupied:.4f}",
-            "skipped_steps": skipped}
+    return {
+        "step": step,
+        "wall_s": f"{seconds:.3f}",
+        "loss": f"{totals['loss'] / n:.6g}",
+        "train_psnr": f"{mse_to_psnr(totals['mse'] / n):.3f}",
+        "heldout_psnr": "" if heldout is None else f"{heldout:.3f}",
+        "lr": f"{lr:.4g}",
+        "samples_per_ray": f"{totals['samples'] / n:.2f}",
+        "occupied": f"{occupied:.4f}",
+        "skipped_steps": skipped,
+    }
 
 
-def train(data: TrainData, space, cfg: TrainConfig, out_dir, evaluate=None, progress=None,
-          resume: bool = True) -> TrainResult:
+def train(
+    data: TrainData, space, cfg: TrainConfig, out_dir, evaluate=None, progress=None, resume: bool = True
+) -> TrainResult:
     """Train (or resume from `out_dir/checkpoint.pt`) and return the model.
 
     `evaluate(model) -> float` is the held-out PSNR (called every `eval_every_s` training
@@ -317,11 +344,25 @@ def train(data: TrainData, space, cfg: TrainConfig, out_dir, evaluate=None, prog
     last_eval = last_ckpt = seconds
 
     def checkpoint():
-        save_checkpoint(ckpt_path, {
-            "model": model.state_dict(), "resolution": model.field.resolution, "optimizer": optimizer.state_dict(),
-            "generator": generator.get_state(), "step": step, "seconds": seconds, "skipped": skipped,
-            "totals": totals, "occupied": occupied, "heldout": heldout, "config": asdict(cfg),
-            "space": space.to_dict(), "n_shutters": data.n_shutters, "reference_shutter": data.reference_shutter})
+        save_checkpoint(
+            ckpt_path,
+            {
+                "model": model.state_dict(),
+                "resolution": model.field.resolution,
+                "optimizer": optimizer.state_dict(),
+                "generator": generator.get_state(),
+                "step": step,
+                "seconds": seconds,
+                "skipped": skipped,
+                "totals": totals,
+                "occupied": occupied,
+                "heldout": heldout,
+                "config": asdict(cfg),
+                "space": space.to_dict(),
+                "n_shutters": data.n_shutters,
+                "reference_shutter": data.reference_shutter,
+            },
+        )
 
     def run_evaluation():
         nonlocal heldout

@@ -29,8 +29,9 @@ def resize_cameras(cameras: Cameras, width: int, height: int) -> Cameras:
     return Cameras(cameras.c2w, intrinsics, cameras.distortion, int(width), int(height))
 
 
-def render_image(model, cameras, index: int, ratio=None, shutter=None, chunk: int = 8192,
-                 depth_in_u: bool = False) -> dict:
+def render_image(
+    model, cameras, index: int, ratio=None, shutter=None, chunk: int = 8192, depth_in_u: bool = False
+) -> dict:
     """Render camera `index` chunk by chunk: dict of float32 numpy `rgb` H×W×3, `opacity`
     H×W and `depth` H×W (space units, or u with `depth_in_u`), at the exposure
     `ratio`/`shutter` (None: the reference exposure)."""
@@ -51,8 +52,11 @@ def render_image(model, cameras, index: int, ratio=None, shutter=None, chunk: in
             with torch.no_grad():
                 u = model.space.depth(model.space.prepare(origins, dirs), u)
         depth[pixels] = u
-    return {"rgb": rgb.reshape(h, w, 3).numpy(), "opacity": opacity.reshape(h, w).numpy(),
-            "depth": depth.reshape(h, w).numpy()}
+    return {
+        "rgb": rgb.reshape(h, w, 3).numpy(),
+        "opacity": opacity.reshape(h, w).numpy(),
+        "depth": depth.reshape(h, w).numpy(),
+    }
 
 
 def render_view(model, cameras, index: int, ratio=None, shutter=None, chunk: int = 8192, outputs=("rgb",)):

@@ -35,8 +35,11 @@ class RawtoolGroup(click.Group):
             click.echo(f"rawtool: error: {e.message}", err=True)
             sys.exit(e.exit_code)
         except KeyboardInterrupt:
-            click.echo("rawtool: interrupted; the previous state of the scene is intact "
-                       "(rerun the command to resume training)", err=True)
+            click.echo(
+                "rawtool: interrupted; the previous state of the scene is intact "
+                "(rerun the command to resume training)",
+                err=True,
+            )
             sys.exit(130)
 
 

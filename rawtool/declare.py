@@ -6,7 +6,7 @@ A stage is declared once, in its module under `rawtool/stages/`:
     class ReportOptions(Options):
         mode: str = option("raw", "raw: the RawNeRF run; ldr: the LDR baseline.", choices=("raw", "ldr"))
 
-    STAGE = Stage("report", "error against run time", ReportOptions, run, folder=None)
+    STAGE = Stage("report", "error against run time", ReportOptions, run, progress=False)
 
 Each field's default, help text, choices and range live in `option(...)`; everything else is
 derived from them: the click command (`command`, with `--help` showing every default and
@@ -21,9 +21,10 @@ import dataclasses
 import json
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import click
 
@@ -46,8 +47,9 @@ class Spec:
     parse: Callable[[Any], Any] | None = None  # the command line's raw value → the field's value
 
 
-def option(default: Any, help: str, *, choices=None, min=None, max=None, min_open=False, flags=(),
-           metavar=None, parse=None) -> Any:
+def option(
+    default: Any, help: str, *, choices=None, min=None, max=None, min_open=False, flags=(), metavar=None, parse=None
+) -> Any:
     """A dataclass field of an options class: its default and how the command line shows and checks it.
 
     Lists are given as tuples (immutable defaults). `min`/`max` bound a number (each element
@@ -109,7 +111,7 @@ class Options:
     """Base of the stages' options dataclasses: values are checked when made."""
 
     def __post_init__(self):
-        for f, spec, kind in specs(type(self)):  # a list where a tuple is declared, as JSON gives back
+        for f, _, kind in specs(type(self)):  # a list where a tuple is declared, as JSON gives back
             if isinstance(getattr(self, f.name), list) and typing.get_origin(_strip_none(kind)) is tuple:
                 setattr(self, f.name, tuple(getattr(self, f.name)))
         check(self)
@@ -132,8 +134,10 @@ class Record:
         name = stage or cls.stage
         data = scene.require(name).get("output")
         if data is None:
-            raise RawtoolError(f"{scene.stage_dir(name) / 'manifest.json'}: written by an older rawtool; "
-                               f"rerun `rawtool {name.split('_')[0]} {scene.root}`")
+            raise RawtoolError(
+                f"{scene.stage_dir(name) / 'manifest.json'}: written by an older rawtool; "
+                f"rerun `rawtool {name.split('_')[0]} {scene.root}`"
+            )
         return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
 
 
@@ -143,9 +147,10 @@ class Stage:
 
     `run(scene, options, progress=...)` returns the stage's manifest (or, for commands that
     write no stage folder, a JSON-able dict); `describe(result)` prints it for people (default:
-    the manifest's decisions and figures). `folder` is the scene folder it writes (None: none);
-    `inputs(scene)` the files it fingerprints, `upstream` the stages whose staleness it
-    inherits; `argument` the positional argument (a scene folder by default).
+    the manifest's decisions and figures). `inputs(scene)` are the files it fingerprints,
+    `upstream` the stages whose staleness it inherits; `argument` the positional argument (a
+    scene folder by default). A stage that writes a folder `SCENE/NAME/` is listed in
+    `rawtool.stages.PIPELINE`.
     """
 
     name: str
@@ -154,15 +159,10 @@ class Stage:
     run: Callable
     inputs: Callable = lambda scene: []
     upstream: tuple[str, ...] = ()
-    folder: str | None = "="
     command: str | None = None  # the command that writes the folder, when not `rawtool NAME`
     argument: str = "scene"
     progress: bool = True  # has a progress bar (gets --quiet)
     describe: Callable[[dict], None] | None = None
-
-    @property
-    def folder_name(self) -> str | None:
-        return self.name if self.folder == "=" else self.folder
 
     def command_for(self, root) -> str:
         """The command line that makes this stage for the scene at `root`."""
@@ -179,8 +179,9 @@ def _strip_none(kind):
 def _repeatable(kind) -> bool:
     """A `tuple[X, ...]` or `list[X]` field: a repeatable option."""
     args = typing.get_args(kind)
-    return typing.get_origin(kind) is list or (typing.get_origin(kind) is tuple and len(args) == 2
-                                              and args[1] is Ellipsis)
+    return typing.get_origin(kind) is list or (
+        typing.get_origin(kind) is tuple and len(args) == 2 and args[1] is Ellipsis
+    )
 
 
 def _click_type(base, spec: Spec):
@@ -191,7 +192,9 @@ def _click_type(base, spec: Spec):
         return click.IntRange(lo, hi, min_open=spec.min_open)
     if base is float and (lo is not None or hi is not None):
         return click.FloatRange(lo, hi, min_open=spec.min_open)
-    return {int: click.INT, float: click.FLOAT, str: click.STRING, Path: click.Path(path_type=Path)}.get(base, click.STRING)
+    return {int: click.INT, float: click.FLOAT, str: click.STRING, Path: click.Path(path_type=Path)}.get(
+        base, click.STRING
+    )
 
 
 def click_option(f: dataclasses.Field, spec: Spec, kind) -> click.Option:
@@ -212,8 +215,7 @@ def click_option(f: dataclasses.Field, spec: Spec, kind) -> click.Option:
         if default:
             kw.update(default=tuple(str(d) if spec.choices else d for d in default), show_default=True)
     elif origin is tuple:
-        kw.update(nargs=len(args), type=_click_type(args[0], spec), default=default,
-                  show_default=default is not None)
+        kw.update(nargs=len(args), type=_click_type(args[0], spec), default=default, show_default=default is not None)
     else:
         kw.update(type=_click_type(kind, spec), default=default, show_default=default is not None)
         if spec.choices is not None and isinstance(spec.choices[0], int):
@@ -268,23 +270,36 @@ def command(stage: Stage) -> click.Command:
         target = values.pop(stage.argument)
         opts = options_from_cli(stage.options, values)
         where = Scene(target) if stage.argument == "scene" else target
-        result = stage.run(where, opts, progress=not quiet and not as_json) if stage.progress \
-            else stage.run(where, opts)
+        result = (
+            stage.run(where, opts, progress=not quiet and not as_json) if stage.progress else stage.run(where, opts)
+        )
         if as_json:
             click.echo(json.dumps(result, indent=2))
         else:
             (stage.describe or summarise)(result)
 
     params: list[click.Parameter] = [
-        click.Argument([stage.argument], type=click.Path(file_okay=stage.argument != "scene", path_type=Path))]
+        click.Argument([stage.argument], type=click.Path(file_okay=stage.argument != "scene", path_type=Path))
+    ]
     params += [click_option(f, spec, kind) for f, spec, kind in specs(stage.options)]
-    params.append(click.Option(["--json", "as_json"], is_flag=True,
-                               help="Print the result (the stage's manifest) as JSON instead of a summary."))
+    params.append(
+        click.Option(
+            ["--json", "as_json"],
+            is_flag=True,
+            help="Print the result (the stage's manifest) as JSON instead of a summary.",
+        )
+    )
     if stage.progress:
         params.append(click.Option(["--quiet", "-q", "quiet"], is_flag=True, help="No progress bars."))
     doc = (stage.run.__doc__ or stage.summary).strip().split("\n\n")[0]
-    return click.Command(stage.name, callback=callback, params=params, help=doc, short_help=stage.summary,
-                         context_settings={"show_default": True})
+    return click.Command(
+        stage.name,
+        callback=callback,
+        params=params,
+        help=doc,
+        short_help=stage.summary,
+        context_settings={"show_default": True},
+    )
 
 
 def one_line_usage_error(e: click.UsageError) -> str:

@@ -27,6 +27,7 @@ OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0])  # [x, -y, -z]
 
 # -- similarity alignment ----------------------------------------------------------------------
 
+
 def umeyama_similarity(src, dst) -> tuple[float, np.ndarray, np.ndarray]:
     """The least-squares similarity (s, R, t) with dst ≈ s·R·src + t (Umeyama 1991, eqs. 40-42).
 
@@ -39,7 +40,7 @@ def umeyama_similarity(src, dst) -> tuple[float, np.ndarray, np.ndarray]:
         raise ValueError(f"need two N×3 arrays with N ≥ 3, got {src.shape} and {dst.shape}")
     mu_src, mu_dst = src.mean(0), dst.mean(0)
     a, b = src - mu_src, dst - mu_dst
-    var_src = (a ** 2).sum() / len(src)
+    var_src = (a**2).sum() / len(src)
     if var_src <= 0:
         raise ValueError("source points coincide: no similarity is defined")
     cov = b.T @ a / len(src)
@@ -77,7 +78,7 @@ def spread(centres) -> float:
     """The diameter of a set of points (N×3): the largest distance between two of them."""
     c = np.asarray(centres, dtype=np.float64)
     diff = c[:, None, :] - c[None, :, :]
-    return float(np.sqrt((diff ** 2).sum(-1)).max())
+    return float(np.sqrt((diff**2).sum(-1)).max())
 
 
 def pose_errors(c2w_est, c2w_true) -> dict:
@@ -114,6 +115,7 @@ def pose_errors(c2w_est, c2w_true) -> dict:
 
 # -- depths and bounds ---------------------------------------------------------------------------
 
+
 def camera_depths(c2w, points) -> np.ndarray:
     """z-depths (M,) of world points (M×3) along the +z axis of one camera (4×4 c2w)."""
     c2w = np.asarray(c2w, dtype=np.float64)
@@ -136,6 +138,7 @@ def depth_bounds(z, low: float = 0.1, high: float = 99.9, min_tail: int = 3) -> 
 
 
 # -- camera layout and normalisation ---------------------------------------------------------------
+
 
 def viewing_spread_deg(c2w) -> np.ndarray:
     """Per camera, the angle in degrees between its viewing direction and the mean direction."""
@@ -197,6 +200,7 @@ def normalisation(c2w, layout: str, near: float) -> dict:
 
 # -- other conventions -----------------------------------------------------------------------------
 
+
 def c2w_to_llff(c2w, height: int, width: int, focal: float) -> np.ndarray:
     """LLFF 3×5 blocks (N×3×5): rotation columns [down, right, backwards], centre, [h, w, f]."""
     c2w = np.asarray(c2w, dtype=np.float64)
@@ -226,6 +230,7 @@ def c2w_to_opengl(c2w) -> np.ndarray:
 
 # -- camera paths for rendering --------------------------------------------------------------------
 
+
 def look_at_c2w(centre, target, down) -> np.ndarray:
     """The 4×4 c2w (OpenCV axes) of a camera at `centre` looking at `target`, its +y axis as
     close to `down` as the viewing direction allows."""
@@ -244,8 +249,9 @@ def spiral_focus_depth(near: float, far: float) -> float:
     return 1.0 / (0.25 / (0.9 * near) + 0.75 / (5.0 * far))
 
 
-def spiral_path(c2w, near: float, far: float, n_frames: int, rotations: float = 2.0, z_rate: float = 0.5,
-                percentile: float = 90.0) -> np.ndarray:
+def spiral_path(
+    c2w, near: float, far: float, n_frames: int, rotations: float = 2.0, z_rate: float = 0.5, percentile: float = 90.0
+) -> np.ndarray:
     """LLFF's `render_path_spiral` for forward-facing captures, in OpenCV axes (n_frames×4×4).
 
     Around the average pose: camera centres on a spiral (x, y, z) = r ⊙ (cos θ, sin θ,

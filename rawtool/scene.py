@@ -29,9 +29,9 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -223,7 +223,7 @@ class Scene:
         try:
             return json.loads(p.read_text())
         except json.JSONDecodeError as e:
-            raise RawtoolError(f"{p}: corrupt manifest ({e}); rerun `rawtool {stage} {self.root}`")
+            raise RawtoolError(f"{p}: corrupt manifest ({e}); rerun `rawtool {stage} {self.root}`") from None
 
     def require(self, stage: str) -> dict:
         """The manifest of an upstream stage, or a one-line error naming the command to run."""
@@ -367,7 +367,9 @@ class StageWriter:
         stage_tmp = self.dir()
         (stage_tmp / RESUME_KEY).unlink(missing_ok=True)
         outputs = sorted(
-            p.relative_to(self._tmp[t]).as_posix() if t == self.stage else f"{t}/{p.relative_to(self._tmp[t]).as_posix()}"
+            p.relative_to(self._tmp[t]).as_posix()
+            if t == self.stage
+            else f"{t}/{p.relative_to(self._tmp[t]).as_posix()}"
             for t in self.targets
             for p in self._tmp[t].rglob("*")
             if p.is_file()

@@ -28,6 +28,10 @@ def needs_compiler():
         pytest.skip("no C compiler: rawtool's C kernels are not built here")
 
 
+# Clean views at two shutter speeds, the fast one miscalibrated (§4.4).
+BRACKETED = {"noise": False, "shutters": [1 / 30, 1 / 120], "miscalibration": [0.89, 0.93, 0.75]}
+
+
 def make_scene(root: Path, preset="demo", **overrides) -> Scene:
     """`rawtool synth` of a preset with overrides (e.g. views=4, true_poses=True)."""
     scene = Scene(root)
@@ -44,8 +48,7 @@ def tiny_scene(tmp_path_factory) -> Scene:
 @pytest.fixture(scope="session")
 def clean_bracketed_scene(tmp_path_factory) -> Scene:
     """4 views, 2 shutter speeds, miscalibrated fast shutter, BGGR, no noise, ISO 800."""
-    return make_scene(tmp_path_factory.mktemp("clean"), views=4, width=48, height=40, iso=800, noise=False,
-                      shutters=[1 / 30, 1 / 120], miscalibration=[0.89, 0.93, 0.75], cfa="BGGR")
+    return make_scene(tmp_path_factory.mktemp("clean"), views=4, width=48, height=40, iso=800, cfa="BGGR", **BRACKETED)
 
 
 def run_cli(*args):
@@ -65,17 +68,34 @@ def assert_one_line_error(result, *needles):
 
 def small_settings(steps: int) -> dict:
     """`rawtool train --set` values for a tiny field (low resolution, few samples): seconds, not minutes."""
-    return {"samples_per_ray": 16, "initial_resolution": (16, 12, 8), "resolution": (32, 24, 16),
-            "growth": (steps // 3,), "occupancy_resolution": (16, 16, 16), "occupancy_start": 8,
-            "occupancy_every": 8, "log_every": 10, "warmup_steps": 5, "field_options": {"colour_components": 4}}
+    return {
+        "samples_per_ray": 16,
+        "initial_resolution": (16, 12, 8),
+        "resolution": (32, 24, 16),
+        "growth": (steps // 3,),
+        "occupancy_resolution": (16, 16, 16),
+        "occupancy_start": 8,
+        "occupancy_every": 8,
+        "log_every": 10,
+        "warmup_steps": 5,
+        "field_options": {"colour_components": 4},
+    }
 
 
 def train_small(scene: Scene, steps: int = 120, mode: str = "raw", seed: int = 0) -> dict:
     """`rawtool train` (the stage's own call) with a tiny field."""
     from rawtool.stages import train
 
-    opts = train.TrainOptions(steps=steps, time_budget=0, batch_rays=512, eval_views=1, mode=mode, seed=seed,
-                              checkpoint_every_s=1e9, trainer=small_settings(steps))
+    opts = train.TrainOptions(
+        steps=steps,
+        time_budget=0,
+        batch_rays=512,
+        eval_views=1,
+        mode=mode,
+        seed=seed,
+        checkpoint_every_s=1e9,
+        trainer=small_settings(steps),
+    )
     return train.run(scene, opts, progress=False)
 
 

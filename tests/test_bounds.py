@@ -5,8 +5,9 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import assert_one_line_error, run_cli
+from test_poses import demo_posed, fern_posed  # noqa: F401  (session fixtures)
+
 from rawtool import geometry as g
 from rawtool.cameras import Cameras
 from rawtool.io import colmap
@@ -15,7 +16,6 @@ from rawtool.scene import Scene
 from rawtool.stages import bounds as stage
 from rawtool.stages import poses
 from rawtool.synth.cameras import orbit_cameras
-from test_poses import demo_posed, fern_posed  # noqa: F401  (session fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +51,10 @@ def test_poses_bounds_rows_match_cameras_and_bounds(demo_bounds):
     hwf = np.load(scene.artifact("bounds", "poses_bounds"))[:, [4, 9, 14]]  # every row's, as LLFF stores it
     np.testing.assert_allclose(hwf, np.tile([180, 240, cams["camera"]["fx"]], (12, 1)))
     assert (llff.width, llff.height, llff.fx) == (240, 180, cams["camera"]["fx"])
-    assert "LLFF stores no distortion (this SIMPLE_RADIAL camera has k1=" in \
-        scene.read_manifest("bounds")["decisions"]["poses_bounds"]["why"]
+    assert (
+        "LLFF stores no distortion (this SIMPLE_RADIAL camera has k1="
+        in scene.read_manifest("bounds")["decisions"]["poses_bounds"]["why"]
+    )
     np.testing.assert_allclose(near_far, [[v["near"], v["far"]] for v in b["views"]])
 
 
@@ -68,11 +70,16 @@ def test_tighten_and_overrides(demo_posed, demo_bounds):  # noqa: F811
     scene, default = demo_bounds
     tight = stage.run(scene, stage.BoundsOptions(tighten=True))
     assert tight["decisions"]["percentiles"]["value"] == [1.0, 99.0]
-    assert tight["figures"]["near"] > default["figures"]["near"] and tight["figures"]["far"] <= default["figures"]["far"]
+    assert (
+        tight["figures"]["near"] > default["figures"]["near"] and tight["figures"]["far"] <= default["figures"]["far"]
+    )
     m = stage.run(scene, stage.BoundsOptions(near=30.0, far=150.0, layout="360"))
     assert (m["figures"]["near"], m["figures"]["far"]) == (30.0, 150.0)
     assert m["decisions"]["override"]["value"] == [30.0, 150.0]
-    assert m["decisions"]["normalisation"]["value"]["layout"] == "360" and "--layout" in m["decisions"]["normalisation"]["why"]
+    assert (
+        m["decisions"]["normalisation"]["value"]["layout"] == "360"
+        and "--layout" in m["decisions"]["normalisation"]["why"]
+    )
     _, near_far = colmap.read_poses_bounds(scene.artifact("bounds", "poses_bounds"))
     assert (near_far == [30.0, 150.0]).all()
     r = run_cli("bounds", scene.root, "--near", 5, "--far", 2)

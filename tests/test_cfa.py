@@ -2,11 +2,20 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
 from conftest import needs_compiler
-from rawtool.raw.cfa import (CFA_PATTERNS, bayer_mask, bin_bayer_2x2, cfa_name, demosaic_bilinear,
-                             demosaic_bilinear_array, mosaic, parse_cfa)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rawtool.raw.cfa import (
+    CFA_PATTERNS,
+    bayer_mask,
+    bin_bayer_2x2,
+    cfa_name,
+    demosaic_bilinear,
+    demosaic_bilinear_array,
+    mosaic,
+    parse_cfa,
+)
 from rawtool.raw.kernels import library, native_kernels
 from rawtool.raw.levels import normalise
 
@@ -59,7 +68,9 @@ def test_native_demosaic_equals_torch_with_levels_and_matrix(layout):
     rng = np.random.default_rng(5)
     dn = rng.integers(0, 4096, (35, 53)).astype(np.uint16)
     # rawpy's raw_image_visible is a crop of the full sensor: rows are strided
-    dn = {"contiguous": dn[:33, :50].copy(), "cropped": dn[1:34, 2:52], "float64": dn[:33, :50].astype(np.float64)}[layout]
+    dn = {"contiguous": dn[:33, :50].copy(), "cropped": dn[1:34, 2:52], "float64": dn[:33, :50].astype(np.float64)}[
+        layout
+    ]
     black = np.array([[500.0, 510.0], [520.0, 530.0]])
     m = rng.normal(size=(3, 3))
     for name in CFA_PATTERNS:

@@ -9,8 +9,9 @@ import sys
 import numpy as np
 import pytest
 import tifffile
+from conftest import assert_one_line_error, shared_data
+from conftest import run_cli as run
 
-from conftest import assert_one_line_error, run_cli as run, shared_data
 from rawtool.io.images import read_image
 
 
@@ -83,17 +84,28 @@ def test_bad_input_exits_2_with_one_line(tmp_path, tiny_scene, problem):
         (raw / "a.dng").write_bytes(good.read_bytes()[:3000])
     elif problem in ("no_matrix", "white_le_black"):
         white = 500 if problem == "white_le_black" else 4095
-        tags = [(50706, 1, 4, bytes([1, 4, 0, 0]), True), (33421, 3, 2, (2, 2), True),
-                (33422, 1, 4, bytes([0, 1, 1, 2]), True), (50714, 3, 1, (528,), True),
-                (50717, 3, 1, (white,), True), (50728, 5, 3, (1, 2, 1, 1, 1, 2), True),
-                (33434, 5, 1, (1, 100), True)]
+        tags = [
+            (50706, 1, 4, bytes([1, 4, 0, 0]), True),
+            (33421, 3, 2, (2, 2), True),
+            (33422, 1, 4, bytes([0, 1, 1, 2]), True),
+            (50714, 3, 1, (528,), True),
+            (50717, 3, 1, (white,), True),
+            (50728, 5, 3, (1, 2, 1, 1, 1, 2), True),
+            (33434, 5, 1, (1, 100), True),
+        ]
         if problem == "white_le_black":
             tags.append((50722, 10, 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True))
             tags.append((50779, 3, 1, (21,), True))
         tifffile.imwrite(raw / "a.dng", np.full((8, 8), 1000, np.uint16), photometric=32803, extratags=tags)
     r = run("ingest", s)
-    needle = {"empty": "no .dng files", "missing": "missing", "not_dng": "a.dng", "truncated": "a.dng",
-              "no_matrix": "ColorMatrix", "white_le_black": "WhiteLevel"}[problem]
+    needle = {
+        "empty": "no .dng files",
+        "missing": "missing",
+        "not_dng": "a.dng",
+        "truncated": "a.dng",
+        "no_matrix": "ColorMatrix",
+        "white_le_black": "WhiteLevel",
+    }[problem]
     assert_one_line_error(r, needle)
     assert_nothing_written(s)
 
@@ -118,12 +130,15 @@ def test_real_canon_550d_tonemaps_to_a_sensible_image(tmp_path):
     assert np.percentile(chroma, 95) > 0.15
 
 
-@pytest.mark.parametrize("name,needle", [
-    ("canon350d_metadata_only.dng", "all pixels are 0"),
-    ("iphone12pro_metadata_only.dng", "pixel data"),
-    ("gopro_hero6_vc5.gpr", "compression 9"),
-    ("leica_m10_truncated.dng", "leica_m10_truncated.dng"),
-])
+@pytest.mark.parametrize(
+    "name,needle",
+    [
+        ("canon350d_metadata_only.dng", "all pixels are 0"),
+        ("iphone12pro_metadata_only.dng", "pixel data"),
+        ("gopro_hero6_vc5.gpr", "compression 9"),
+        ("leica_m10_truncated.dng", "leica_m10_truncated.dng"),
+    ],
+)
 def test_real_files_that_cannot_be_tonemapped_say_why(tmp_path, name, needle):
     src = shared_data("real-raw", name)
     out = tmp_path / "x.png"

@@ -6,13 +6,22 @@ import rawpy
 
 from rawtool.io.dng import write_dng
 from rawtool.raw.cfa import parse_cfa
-from rawtool.raw.colour import (RGB_TO_XYZ, camera_to_rgb_matrix, neutral_for_d65, raw_to_rgb_matrix,
-                                rgb_to_raw_matrix, rownorm)
+from rawtool.raw.colour import (
+    RGB_TO_XYZ,
+    camera_to_rgb_matrix,
+    neutral_for_d65,
+    raw_to_rgb_matrix,
+    rgb_to_raw_matrix,
+    rownorm,
+)
 from rawtool.stages.synth import COLOR_MATRIX_A, COLOR_MATRIX_D65
 
 # The two Canon 350D matrices and an arbitrary third XYZ→camera matrix.
-MATRICES = [COLOR_MATRIX_D65, COLOR_MATRIX_A,
-            np.array([[0.7034, -0.0804, -0.1014], [-0.4420, 1.2564, 0.2058], [-0.0851, 0.1994, 0.5758]])]
+MATRICES = [
+    COLOR_MATRIX_D65,
+    COLOR_MATRIX_A,
+    np.array([[0.7034, -0.0804, -0.1014], [-0.4420, 1.2564, 0.2058], [-0.0851, 0.1994, 0.5758]]),
+]
 
 
 @pytest.mark.parametrize("cm", MATRICES)
@@ -20,9 +29,19 @@ def test_c_all_matches_libraw(tmp_path, cm):
     """LibRaw's `color_matrix` (cam → sRGB from the D65 ColorMatrix) equals our C_all."""
     p = tmp_path / "c.dng"
     neutral = neutral_for_d65(cm)
-    write_dng(p, np.full((64, 64), 1000, np.uint16), cfa_pattern=parse_cfa("RGGB"), black_level=528,
-              white_level=4095, as_shot_neutral=neutral, color_matrix1=COLOR_MATRIX_A, color_matrix2=cm,
-              calibration_illuminants=(17, 21), exposure_time=0.01, iso=100)
+    write_dng(
+        p,
+        np.full((64, 64), 1000, np.uint16),
+        cfa_pattern=parse_cfa("RGGB"),
+        black_level=528,
+        white_level=4095,
+        as_shot_neutral=neutral,
+        color_matrix1=COLOR_MATRIX_A,
+        color_matrix2=cm,
+        calibration_illuminants=(17, 21),
+        exposure_time=0.01,
+        iso=100,
+    )
     with rawpy.imread(str(p)) as raw:
         libraw = np.asarray(raw.color_matrix)[:, :3]
         wb = np.asarray(raw.camera_whitebalance)[:3]

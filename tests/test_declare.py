@@ -6,10 +6,9 @@ import dataclasses
 import math
 
 import pytest
-
 from conftest import assert_one_line_error, run_cli
-from rawtool.declare import (Options, Record, check, click_option, command, flag_name, option, options_from_cli,
-                             specs)
+
+from rawtool.declare import Options, Record, check, click_option, command, flag_name, option, options_from_cli, specs
 from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, stage_table
 from rawtool.stages import MODULES, declaration
@@ -141,8 +140,18 @@ def test_a_manifest_of_an_older_rawtool_is_stale_and_its_record_asks_for_a_rerun
 
 def test_the_stage_table_comes_from_the_declarations():
     table = stage_table()
-    assert list(table) == ["synth", "ingest", "poses", "bounds", "train", "train_ldr", "tonemap", "render", "eval",
-                           "defocus"]
+    assert list(table) == [
+        "synth",
+        "ingest",
+        "poses",
+        "bounds",
+        "train",
+        "train_ldr",
+        "tonemap",
+        "render",
+        "eval",
+        "defocus",
+    ]
     assert table["train_ldr"].command_for("S") == "rawtool train S --mode ldr"
     assert {s.name for s in COMMANDS} >= set(table) - {"train_ldr"}
     assert all(declaration(name).name == name for name in MODULES)  # the table names each module's own stage

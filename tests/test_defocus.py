@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from conftest import assert_one_line_error, run_cli
+
 from nerf.mpi import defocus, over_composite
 from nerf.poses import average_pose
 from nerf.rays import make_cameras, ndc_space_for
@@ -49,8 +49,11 @@ def test_mpi_is_cached_until_the_checkpoint_changes(trained_scene):
 
 
 def test_output_is_algorithm_1_on_the_cached_mpi(trained_scene):
-    m = stage.run(trained_scene, stage.DefocusOptions(planes=12, samples_per_plane=2, aperture=0.8,
-                                                      shift=(0.3, -0.2), focus_plane=4.0), progress=False)
+    m = stage.run(
+        trained_scene,
+        stage.DefocusOptions(planes=12, samples_per_plane=2, aperture=0.8, shift=(0.3, -0.2), focus_plane=4.0),
+        progress=False,
+    )
     colour, alpha = cached_mpi(trained_scene)
     got, attrs = read_exr(trained_scene.artifact("defocus", "exr"))
     np.testing.assert_allclose(got, defocus(colour, alpha, 4.0, 0.8, (0.3, -0.2)).numpy(), rtol=1e-6, atol=1e-7)
@@ -61,8 +64,9 @@ def test_output_is_algorithm_1_on_the_cached_mpi(trained_scene):
 
 def test_zero_aperture_is_the_all_in_focus_image_and_matches_the_model(trained_scene):
     stage.run(trained_scene, stage.DefocusOptions(planes=24, samples_per_plane=4, aperture=0.0), progress=False)
-    np.testing.assert_array_equal(read_image(trained_scene.artifact("defocus", "png")),
-                                  read_image(trained_scene.artifact("defocus", "sharp")))
+    np.testing.assert_array_equal(
+        read_image(trained_scene.artifact("defocus", "png")), read_image(trained_scene.artifact("defocus", "sharp"))
+    )
     colour, alpha = cached_mpi(trained_scene)
     views, run = load_trained(trained_scene)
     reference = average_pose(views.cameras.c2w)
@@ -78,11 +82,15 @@ def test_zero_aperture_is_the_all_in_focus_image_and_matches_the_model(trained_s
 def test_focus_depth_and_pull(trained_scene):
     views, _ = load_trained(trained_scene)
     z = float(np.sqrt(views.near * views.far))
-    m = stage.run(trained_scene, stage.DefocusOptions(planes=8, samples_per_plane=1, focus_depth=z, focus_pull=3),
-                  progress=False)
+    m = stage.run(
+        trained_scene, stage.DefocusOptions(planes=8, samples_per_plane=1, focus_depth=z, focus_pull=3), progress=False
+    )
     assert m["figures"]["focus_depth"] == pytest.approx(z, rel=1e-5) and m["figures"]["pull_frames"] == 3
     assert sorted(p.name for p in (trained_scene.stage_dir("defocus") / "focus_pull" / "png").iterdir()) == [
-        "frame_000.png", "frame_001.png", "frame_002.png"]
+        "frame_000.png",
+        "frame_001.png",
+        "frame_002.png",
+    ]
 
 
 def test_bad_focus_options_fail_in_one_line(trained_scene):

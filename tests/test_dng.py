@@ -7,6 +7,7 @@ the real files in ../shared/data/real-raw, whose tests skip when that folder is 
 import json
 import os
 import re
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -23,29 +24,67 @@ REAL_RAW = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-raw"
 BLACK = ((512, 514), (516, 518))
 MATRIX1 = ((0.6461, -0.1164, -0.0857), (-0.3825, 1.1597, 0.2534), (-0.0416, 0.154, 0.6039))
 MATRIX2 = ((0.6018, -0.0617, -0.0965), (-0.8645, 1.5881, 0.2975), (-0.153, 0.1719, 0.7642))
-TAGS = dict(cfa_pattern="RGGB", black_level=BLACK, white_level=16383,
-            as_shot_neutral=(0.5, 1.0, 0.625), color_matrix1=MATRIX1, color_matrix2=MATRIX2,
-            exposure_time=0.01, iso=800, noise_profile=(1.5e-5, 2.25e-7), baseline_exposure=0.5)
-NO_TAGS = dict(black_level=None, white_level=None, as_shot_neutral=None, color_matrix1=None,
-               color_matrix2=None, calibration_illuminants=(None, None), exposure_time=None,
-               iso=None, noise_profile=None, baseline_exposure=None, make="other", model="camera")
+TAGS = dict(
+    cfa_pattern="RGGB",
+    black_level=BLACK,
+    white_level=16383,
+    as_shot_neutral=(0.5, 1.0, 0.625),
+    color_matrix1=MATRIX1,
+    color_matrix2=MATRIX2,
+    exposure_time=0.01,
+    iso=800,
+    noise_profile=(1.5e-5, 2.25e-7),
+    baseline_exposure=0.5,
+)
+NO_TAGS = dict(
+    black_level=None,
+    white_level=None,
+    as_shot_neutral=None,
+    color_matrix1=None,
+    color_matrix2=None,
+    calibration_illuminants=(None, None),
+    exposure_time=None,
+    iso=None,
+    noise_profile=None,
+    baseline_exposure=None,
+    make="other",
+    model="camera",
+)
 
 SIDECAR = {  # what exiftool prints for a file written with TAGS and cfa_pattern="GRBG"
-    "SourceFile": "a.dng", "Make": "rawtool", "Model": "synthetic",
-    "UniqueCameraModel": "rawtool synthetic", "ImageWidth": 8, "ImageHeight": 8,
-    "CFARepeatPatternDim": "2 2", "CFAPattern2": "1 0 2 1", "BlackLevelRepeatDim": "2 2",
-    "BlackLevel": "512 514 516 518", "WhiteLevel": 16383, "AsShotNeutral": "0.5 1 0.625",
+    "SourceFile": "a.dng",
+    "Make": "rawtool",
+    "Model": "synthetic",
+    "UniqueCameraModel": "rawtool synthetic",
+    "ImageWidth": 8,
+    "ImageHeight": 8,
+    "CFARepeatPatternDim": "2 2",
+    "CFAPattern2": "1 0 2 1",
+    "BlackLevelRepeatDim": "2 2",
+    "BlackLevel": "512 514 516 518",
+    "WhiteLevel": 16383,
+    "AsShotNeutral": "0.5 1 0.625",
     "ColorMatrix1": " ".join(map(str, np.ravel(MATRIX1))),
     "ColorMatrix2": " ".join(map(str, np.ravel(MATRIX2))),
-    "BaselineExposure": 0.5, "NoiseProfile": "1.5e-05 2.25e-07", "ISO": 800,
+    "BaselineExposure": 0.5,
+    "NoiseProfile": "1.5e-05 2.25e-07",
+    "ISO": 800,
 }
 SIDECAR_STYLES = {
-    "exiftool -json": {"ExposureTime": "1/100", "CalibrationIlluminant1": "Standard Light A",
-                       "CalibrationIlluminant2": "D65", "Compression": "Uncompressed",
-                       "PhotometricInterpretation": "Color Filter Array"},
-    "exiftool -json -n": {"ExposureTime": 0.01, "CalibrationIlluminant1": 17,
-                          "CalibrationIlluminant2": 21, "Compression": 1,
-                          "PhotometricInterpretation": 32803},
+    "exiftool -json": {
+        "ExposureTime": "1/100",
+        "CalibrationIlluminant1": "Standard Light A",
+        "CalibrationIlluminant2": "D65",
+        "Compression": "Uncompressed",
+        "PhotometricInterpretation": "Color Filter Array",
+    },
+    "exiftool -json -n": {
+        "ExposureTime": 0.01,
+        "CalibrationIlluminant1": 17,
+        "CalibrationIlluminant2": 21,
+        "Compression": 1,
+        "PhotometricInterpretation": 32803,
+    },
 }
 
 
@@ -99,8 +138,7 @@ def test_write_read_round_trip_is_exact(tmp_path, name):
 def test_scalar_black_level_and_arbitrary_rationals_round_trip(tmp_path):
     path = tmp_path / "a.dng"
     matrix = np.random.default_rng(1).normal(size=(3, 3))
-    _write(path, black_level=600.25, color_matrix2=matrix, exposure_time=1 / 3,
-           baseline_exposure=-0.3022167682647705)
+    _write(path, black_level=600.25, color_matrix2=matrix, exposure_time=1 / 3, baseline_exposure=-0.3022167682647705)
     meta = read_metadata(path)
     assert meta.black_level.tolist() == [[600.25, 600.25], [600.25, 600.25]]
     np.testing.assert_allclose(meta.color_matrix, matrix, rtol=1e-12, atol=1e-15)
@@ -115,19 +153,16 @@ def test_active_area_crop_and_pattern_are_relative_to_the_visible_origin(tmp_pat
     # Each pixel holds 4000 × its colour index; GRBG is anchored at the ActiveArea origin.
     rows, cols = np.indices((40, 60))
     colours = parse_cfa("GRBG")[(rows - top) % 2, (cols - left) % 2]
-    mosaic = _write(path, _mosaic() % 1000 + (4000 * colours).astype(np.uint16),
-                    cfa_pattern="GRBG", active_area=area)
+    mosaic = _write(path, _mosaic() % 1000 + (4000 * colours).astype(np.uint16), cfa_pattern="GRBG", active_area=area)
     meta = read_metadata(path)
     pixels = read_pixels(path, meta)
     first_row, first_col = top + top % 2, left + left % 2  # LibRaw starts CFA images on even
     assert (meta.height, meta.width) == (bottom - first_row, right - first_col)
     np.testing.assert_array_equal(pixels, mosaic[first_row:bottom, first_col:right])
     visible_rows, visible_cols = np.indices(pixels.shape)
-    np.testing.assert_array_equal(pixels // 4000,
-                                  meta.cfa_pattern[visible_rows % 2, visible_cols % 2])
+    np.testing.assert_array_equal(pixels // 4000, meta.cfa_pattern[visible_rows % 2, visible_cols % 2])
     # DNG anchors the BlackLevel pattern at the ActiveArea origin, like CFAPattern.
-    black = np.array(BLACK)[(first_row - top + np.arange(2)[:, None]) % 2,
-                            (first_col - left + np.arange(2)) % 2]
+    black = np.array(BLACK)[(first_row - top + np.arange(2)[:, None]) % 2, (first_col - left + np.arange(2)) % 2]
     assert meta.black_level.tolist() == black.tolist()
     with rawpy.imread(str(path)) as raw:
         assert _libraw_colours(raw.raw_pattern).tolist() == meta.cfa_pattern.tolist()
@@ -137,19 +172,37 @@ def test_active_area_crop_and_pattern_are_relative_to_the_visible_origin(tmp_pat
 def _write_with_tifffile(path, image, photometric, extratags):
     """A DNG of `image` written by tifffile directly (for layouts write_dng does not make), with
     Make, DNGVersion, a D65 identity ColorMatrix1 and AsShotNeutral (0.5, 1, 0.75)."""
-    tifffile.imwrite(path, image, photometric=photometric, metadata=None, extratags=[
-        (271, "s", 0, "rawtool", True), (50706, "B", 4, (1, 4, 0, 0), True),
-        (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),
-        (50778, "H", 1, 21, True), (50728, "2I", 3, (1, 2, 1, 1, 3, 4), True), *extratags])
+    tifffile.imwrite(
+        path,
+        image,
+        photometric=photometric,
+        metadata=None,
+        extratags=[
+            (271, "s", 0, "rawtool", True),
+            (50706, "B", 4, (1, 4, 0, 0), True),
+            (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1), True),
+            (50778, "H", 1, 21, True),
+            (50728, "2I", 3, (1, 2, 1, 1, 3, 4), True),
+            *extratags,
+        ],
+    )
 
 
 def test_linear_raw_reads_three_linearised_samples_inside_the_active_area(tmp_path):
     path = tmp_path / "linear.dng"
     image = _mosaic((30, 40, 3))
     table = np.arange(16384, dtype=np.uint16) // 2
-    _write_with_tifffile(path, image, 34892, [
-        (50714, "H", 3, (64, 65, 66), True), (50717, "H", 3, (16383,) * 3, True),
-        (50829, "I", 4, (1, 1, 29, 39), True), (50712, "H", table.size, table, True)])
+    _write_with_tifffile(
+        path,
+        image,
+        34892,
+        [
+            (50714, "H", 3, (64, 65, 66), True),
+            (50717, "H", 3, (16383,) * 3, True),
+            (50829, "I", 4, (1, 1, 29, 39), True),
+            (50712, "H", table.size, table, True),
+        ],
+    )
     meta = read_metadata(path)
     assert meta.linear and meta.cfa_pattern is None
     assert (meta.height, meta.width) == (28, 38)
@@ -177,11 +230,14 @@ def test_sidecar_gives_the_same_metadata_as_the_tags(tmp_path, style):
     assert from_sidecar == from_tags
 
 
-@pytest.mark.parametrize("text, match", [
-    ("not json", "cannot read the exiftool sidecar"),
-    ('{"WhiteLevel": 4095}', "not an exiftool -json sidecar"),
-    ('[{"WhiteLevel": "lots", "AsShotNeutral": "1 1 1"}]', "tag WhiteLevel is 'lots'"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("not json", "cannot read the exiftool sidecar"),
+        ('{"WhiteLevel": 4095}', "not an exiftool -json sidecar"),
+        ('[{"WhiteLevel": "lots", "AsShotNeutral": "1 1 1"}]', "tag WhiteLevel is 'lots'"),
+    ],
+)
 def test_bad_sidecars_raise(tmp_path, text, match):
     path, sidecar = tmp_path / "a.dng", tmp_path / "a.json"
     _write(path)
@@ -190,38 +246,51 @@ def test_bad_sidecars_raise(tmp_path, text, match):
         read_metadata(path, sidecar)
 
 
-@pytest.mark.parametrize("matrices, lights, chosen, source, warns", [
-    ((MATRIX1, MATRIX2), (17, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
-    ((MATRIX1, MATRIX2), (21, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
-    ((MATRIX1, MATRIX2), (21, 17), MATRIX1, "ColorMatrix1 (CalibrationIlluminant1=21, D65)", False),
-    ((MATRIX1, MATRIX2), (23, 17), MATRIX1,
-     "ColorMatrix1 (CalibrationIlluminant1=23, D50; closest to D65)", False),
-    ((MATRIX1, MATRIX2), (17, 24), MATRIX2,
-     "ColorMatrix2 (CalibrationIlluminant2=24, ISO Studio Tungsten; closest to D65)", False),
-    ((None, MATRIX2), (None, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
-    ((MATRIX1, None), (None, None), MATRIX1,
-     "ColorMatrix1 (no CalibrationIlluminant; assumed D65)", True),
-    ((MATRIX1, None), (17, None), MATRIX1, "ColorMatrix1 (CalibrationIlluminant1=17, "
-     "Standard Light A; the only matrix, used for D65)", True),
-])
+@pytest.mark.parametrize(
+    "matrices, lights, chosen, source, warns",
+    [
+        ((MATRIX1, MATRIX2), (17, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
+        ((MATRIX1, MATRIX2), (21, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
+        ((MATRIX1, MATRIX2), (21, 17), MATRIX1, "ColorMatrix1 (CalibrationIlluminant1=21, D65)", False),
+        ((MATRIX1, MATRIX2), (23, 17), MATRIX1, "ColorMatrix1 (CalibrationIlluminant1=23, D50; closest to D65)", False),
+        (
+            (MATRIX1, MATRIX2),
+            (17, 24),
+            MATRIX2,
+            "ColorMatrix2 (CalibrationIlluminant2=24, ISO Studio Tungsten; closest to D65)",
+            False,
+        ),
+        ((None, MATRIX2), (None, 21), MATRIX2, "ColorMatrix2 (CalibrationIlluminant2=21, D65)", False),
+        ((MATRIX1, None), (None, None), MATRIX1, "ColorMatrix1 (no CalibrationIlluminant; assumed D65)", True),
+        (
+            (MATRIX1, None),
+            (17, None),
+            MATRIX1,
+            "ColorMatrix1 (CalibrationIlluminant1=17, Standard Light A; the only matrix, used for D65)",
+            True,
+        ),
+    ],
+)
 def test_colour_matrix_choice(tmp_path, matrices, lights, chosen, source, warns):
     path = tmp_path / "a.dng"
-    _write(path, color_matrix1=matrices[0], color_matrix2=matrices[1],
-           calibration_illuminants=lights)
+    _write(path, color_matrix1=matrices[0], color_matrix2=matrices[1], calibration_illuminants=lights)
     meta = read_metadata(path)
     assert meta.color_matrix.tolist() == [list(row) for row in chosen]
     assert meta.color_matrix_source == source
     assert any("colour matrix" in line for line in meta.warnings) == warns
 
 
-@pytest.mark.parametrize("changes, match", [
-    (dict(as_shot_neutral=None), "missing AsShotNeutral tag"),
-    (dict(color_matrix1=None, color_matrix2=None), "missing ColorMatrix1/ColorMatrix2 tag"),
-    (dict(white_level=515), "WhiteLevel 515 is not above BlackLevel 518"),
-    (dict(black_level=4095, white_level=4095), "WhiteLevel 4095 is not above BlackLevel 4095"),
-    (dict(cfa_pattern=np.tile([[0, 1], [1, 2]], (3, 3))), "unsupported CFA: a 6×6 pattern"),
-    (dict(cfa_pattern=((0, 1), (2, 1))), "unsupported CFA pattern"),
-])
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(as_shot_neutral=None), "missing AsShotNeutral tag"),
+        (dict(color_matrix1=None, color_matrix2=None), "missing ColorMatrix1/ColorMatrix2 tag"),
+        (dict(white_level=515), "WhiteLevel 515 is not above BlackLevel 518"),
+        (dict(black_level=4095, white_level=4095), "WhiteLevel 4095 is not above BlackLevel 4095"),
+        (dict(cfa_pattern=np.tile([[0, 1], [1, 2]], (3, 3))), "unsupported CFA: a 6×6 pattern"),
+        (dict(cfa_pattern=((0, 1), (2, 1))), "unsupported CFA pattern"),
+    ],
+)
 def test_bad_tags_raise_naming_the_problem(tmp_path, changes, match):
     path = tmp_path / "a.dng"
     _write(path, **changes)
@@ -237,10 +306,18 @@ def test_missing_levels_and_exposure_default_with_warnings(tmp_path):
     assert meta.white_level == 65535
     assert (meta.exposure_time, meta.iso) == (None, None)
     assert [line.split(": ")[1].split()[:2] for line in meta.warnings] == [
-        ["no", "BlackLevel"], ["no", "WhiteLevel"], ["no", "exposure"], ["no", "ISO"]]
+        ["no", "BlackLevel"],
+        ["no", "WhiteLevel"],
+        ["no", "exposure"],
+        ["no", "ISO"],
+    ]
     eight_bit = tmp_path / "eight_bit.dng"  # the WhiteLevel default follows BitsPerSample
-    _write_with_tifffile(eight_bit, np.ones((30, 40), np.uint8), 32803,
-                         [(33421, "H", 2, (2, 2), True), (33422, "B", 4, (0, 1, 1, 2), True)])
+    _write_with_tifffile(
+        eight_bit,
+        np.ones((30, 40), np.uint8),
+        32803,
+        [(33421, "H", 2, (2, 2), True), (33422, "B", 4, (0, 1, 1, 2), True)],
+    )
     assert read_metadata(eight_bit).white_level == 255
 
 
@@ -249,9 +326,12 @@ def test_unreadable_files_raise(tmp_path):
     text.write_text("not a raw file\n")
     empty.write_bytes(b"")
     tifffile.imwrite(rgb, np.zeros((8, 8, 3), np.uint8), photometric="rgb")
-    for path, match in [(text, "not a TIFF/DNG file"), (empty, "not a TIFF/DNG file"),
-                        (tmp_path / "absent.dng", "no such file"),
-                        (rgb, "no full-resolution CFA or LinearRaw image")]:
+    for path, match in [
+        (text, "not a TIFF/DNG file"),
+        (empty, "not a TIFF/DNG file"),
+        (tmp_path / "absent.dng", "no such file"),
+        (rgb, "no full-resolution CFA or LinearRaw image"),
+    ]:
         with _raises(path, match):
             read_metadata(path)
 
@@ -273,8 +353,14 @@ def test_damaged_files_raise_only_rawtool_errors(tmp_path):
     data = source.read_bytes()
     rng = np.random.default_rng(2)
     damaged = [data[:size] for size in range(0, 600, 25)]
-    damaged += [bytes(np.where(rng.random(len(data)) < 0.01, rng.integers(0, 256, len(data)),
-                               np.frombuffer(data, np.uint8)).astype(np.uint8)) for _ in range(5)]
+    damaged += [
+        bytes(
+            np.where(
+                rng.random(len(data)) < 0.01, rng.integers(0, 256, len(data)), np.frombuffer(data, np.uint8)
+            ).astype(np.uint8)
+        )
+        for _ in range(5)
+    ]
     for content in damaged:
         path.write_bytes(content)
         try:
@@ -287,7 +373,7 @@ def test_write_is_atomic(tmp_path):
     path = tmp_path / "a.dng"
     _write(path)
     before = path.read_bytes()
-    with pytest.raises(Exception):  # a negative RATIONAL cannot be written
+    with pytest.raises(struct.error):  # a negative RATIONAL cannot be written
         _write(path, as_shot_neutral=(-1.0, 1.0, 1.0))
     assert path.read_bytes() == before
     assert os.listdir(tmp_path) == ["a.dng"]
@@ -351,8 +437,7 @@ def test_gopro_vc5_tags_then_unsupported_compression():
     assert (meta.exposure_time, meta.iso, meta.compression) == (1 / 455, 100, 9)
     assert meta.noise_profile == pytest.approx([1.562010002e-4, 4.880019944e-8])
     assert (meta.white_level, meta.black_level.tolist()) == (16383, [[0, 0], [0, 0]])
-    assert meta.color_matrix_source == (
-        "ColorMatrix2 (CalibrationIlluminant2=23, D50; closest to D65)")
+    assert meta.color_matrix_source == ("ColorMatrix2 (CalibrationIlluminant2=23, D50; closest to D65)")
     with _raises(path, r"unsupported compression 9 \(GoPro VC-5\)"):
         read_pixels(path, meta)
 

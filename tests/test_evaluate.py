@@ -5,8 +5,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import assert_one_line_error, run_cli, train_small
+
 from rawtool.io.images import read_image, write_exr, write_png
 from rawtool.scene import Scene
 from rawtool.stages import evaluate
@@ -15,8 +15,10 @@ from rawtool.stages.views import load_trained
 
 def strict_json(path):
     """eval.json parsed as strict JSON (no NaN / Infinity)."""
+
     def refuse(token):
         raise ValueError(f"non-standard JSON constant {token}")
+
     return json.loads(path.read_text(), parse_constant=refuse)
 
 
@@ -94,6 +96,7 @@ def test_ldr_baseline_joins_the_comparison(trained_scene, tmp_path):
 
 def test_bad_truth_options_fail_in_one_line(trained_scene, tmp_path):
     assert_one_line_error(run_cli("eval", trained_scene.root, "--truth", "view_000", "-q"), "expected VIEW=FILE")
-    assert_one_line_error(run_cli("eval", trained_scene.root, "--truth", f"view_000={tmp_path / 'x.dng'}", "-q"),
-                          "no such file")
+    assert_one_line_error(
+        run_cli("eval", trained_scene.root, "--truth", f"view_000={tmp_path / 'x.dng'}", "-q"), "no such file"
+    )
     assert_one_line_error(run_cli("eval", trained_scene.root, "--view", "view_999", "-q"), "view_999")

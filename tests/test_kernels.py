@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import needs_compiler
+
 from rawtool.raw import kernels
 from rawtool.raw.cfa import demosaic_bilinear, parse_cfa
 from rawtool.raw.tonemap import percentile, tonemap
@@ -60,8 +60,13 @@ def test_thread_bands_do_not_change_the_result():
         for n in (1, 3, 8):
             kernels.set_num_threads(n)
             assert kernels.num_threads() == n
-            results.append((demosaic_bilinear(dn, parse_cfa("GRBG")).numpy(), percentile(rgb, 97),
-                            tonemap(rgb[..., :3], exposure=0.5, bits=16)[0]))
+            results.append(
+                (
+                    demosaic_bilinear(dn, parse_cfa("GRBG")).numpy(),
+                    percentile(rgb, 97),
+                    tonemap(rgb[..., :3], exposure=0.5, bits=16)[0],
+                )
+            )
     finally:
         kernels.set_num_threads(previous)
     for got in results[1:]:
@@ -73,18 +78,25 @@ def test_thread_bands_do_not_change_the_result():
 def test_thread_count_from_the_environment_without_torch():
     """Precedence: set_num_threads, $RAWTOOL_THREADS, torch's count (only where torch is
     loaded), $OMP_NUM_THREADS (its first level), the CPUs this process may use."""
-    code = ("import os, sys\n"
-            "from rawtool.raw import kernels\n"
-            "print(kernels.num_threads())\n"
-            "kernels.set_num_threads(5)\n"
-            "print(kernels.num_threads())\n"
-            "assert 'torch' not in sys.modules\n")
+    code = (
+        "import os, sys\n"
+        "from rawtool.raw import kernels\n"
+        "print(kernels.num_threads())\n"
+        "kernels.set_num_threads(5)\n"
+        "print(kernels.num_threads())\n"
+        "assert 'torch' not in sys.modules\n"
+    )
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     base = {k: v for k, v in os.environ.items() if k not in ("RAWTOOL_THREADS", "OMP_NUM_THREADS")}
-    for extra, expected in [({}, affinity), ({"OMP_NUM_THREADS": "3,2"}, 3), ({"OMP_NUM_THREADS": "junk"}, affinity),
-                            ({"OMP_NUM_THREADS": "3", "RAWTOOL_THREADS": "7"}, 7)]:
-        out = subprocess.run([sys.executable, "-c", code], env={**base, **extra}, capture_output=True, text=True,
-                             timeout=60, check=True).stdout.split()
+    for extra, expected in [
+        ({}, affinity),
+        ({"OMP_NUM_THREADS": "3,2"}, 3),
+        ({"OMP_NUM_THREADS": "junk"}, affinity),
+        ({"OMP_NUM_THREADS": "3", "RAWTOOL_THREADS": "7"}, 7),
+    ]:
+        out = subprocess.run(
+            [sys.executable, "-c", code], env={**base, **extra}, capture_output=True, text=True, timeout=60, check=True
+        ).stdout.split()
         assert out == [str(expected), "5"], (extra, out)
 
 
@@ -104,17 +116,19 @@ def test_thread_count_follows_torch_where_torch_is_loaded(monkeypatch):
 
 
 def test_a_forked_child_can_still_run_the_kernels():
-    code = ("import os, sys, numpy as np\n"
-            "from rawtool.raw import kernels\n"
-            "from rawtool.raw.cfa import demosaic_bilinear_array, parse_cfa\n"
-            "kernels.set_num_threads(2)\n"
-            "x = np.ones((40, 40), np.float32)\n"
-            "for _ in range(3):  # idle pool threads, which the child does not have\n"
-            "    demosaic_bilinear_array(x, parse_cfa('RGGB'))\n"
-            "assert 'torch' not in sys.modules\n"
-            "pid = os.fork()\n"
-            "if pid == 0:\n"
-            "    os._exit(0 if float(demosaic_bilinear_array(x, parse_cfa('RGGB')).sum()) == 4800 else 1)\n"
-            "_, status = os.waitpid(pid, 0)\n"
-            "raise SystemExit(os.waitstatus_to_exitcode(status))\n")
+    code = (
+        "import os, sys, numpy as np\n"
+        "from rawtool.raw import kernels\n"
+        "from rawtool.raw.cfa import demosaic_bilinear_array, parse_cfa\n"
+        "kernels.set_num_threads(2)\n"
+        "x = np.ones((40, 40), np.float32)\n"
+        "for _ in range(3):  # idle pool threads, which the child does not have\n"
+        "    demosaic_bilinear_array(x, parse_cfa('RGGB'))\n"
+        "assert 'torch' not in sys.modules\n"
+        "pid = os.fork()\n"
+        "if pid == 0:\n"
+        "    os._exit(0 if float(demosaic_bilinear_array(x, parse_cfa('RGGB')).sum()) == 4800 else 1)\n"
+        "_, status = os.waitpid(pid, 0)\n"
+        "raise SystemExit(os.waitstatus_to_exitcode(status))\n"
+    )
     assert subprocess.run([sys.executable, "-c", code], timeout=30, env=os.environ).returncode == 0

@@ -42,13 +42,19 @@ def reference_defocus(colour, alpha, i_focus, delta_r, delta_d):
                 sx, sy = x - dx, y - dy
                 x0, y0 = int(np.floor(sx)), int(np.floor(sy))
                 fx, fy = sx - x0, sy - y0
-                layer[y, x] = ((1 - fx) * (1 - fy) * blurred(y0, x0) + fx * (1 - fy) * blurred(y0, x0 + 1)
-                               + (1 - fx) * fy * blurred(y0 + 1, x0) + fx * fy * blurred(y0 + 1, x0 + 1))
+                layer[y, x] = (
+                    (1 - fx) * (1 - fy) * blurred(y0, x0)
+                    + fx * (1 - fy) * blurred(y0, x0 + 1)
+                    + (1 - fx) * fy * blurred(y0 + 1, x0)
+                    + fx * fy * blurred(y0 + 1, x0 + 1)
+                )
         out = layer[..., :3] + (1 - layer[..., 3:]) * out
     return out
 
 
-@pytest.mark.parametrize("i_focus,delta_r,delta_d", [(2, 1.3, (0.0, 0.0)), (0.5, 0.8, (0.7, -0.4)), (4, 0.0, (1.0, 0.0))])
+@pytest.mark.parametrize(
+    "i_focus,delta_r,delta_d", [(2, 1.3, (0.0, 0.0)), (0.5, 0.8, (0.7, -0.4)), (4, 0.0, (1.0, 0.0))]
+)
 def test_defocus_matches_per_pixel_reference(i_focus, delta_r, delta_d):
     colour, alpha = random_mpi()
     got = defocus(colour, alpha, i_focus, delta_r, delta_d).numpy()
@@ -191,7 +197,7 @@ def test_an_opaque_wall_lands_on_its_plane_and_stays_sharp_in_focus():
 
     c, a = bake_mpi(space, density, colour, o, d, NEAR, FAR, n, 4)
     c, a = c.reshape(n, 18, 24, 3), a.reshape(n, 18, 24)
-    assert torch.all(a[wall] == 1) and torch.all(a[wall + 1:] == 0)
+    assert torch.all(a[wall] == 1) and torch.all(a[wall + 1 :] == 0)
     sharp = over_composite(c, a)
     torch.testing.assert_close(sharp, c[wall])
     torch.testing.assert_close(defocus(c, a, wall, 2.0), sharp)  # in focus: unchanged by any aperture

@@ -9,8 +9,16 @@ import torch.nn.functional as F
 
 from nerf.fields import ENCODERS, make_encoder, make_field
 from nerf.fields.heads import COLOUR_MAX_LOG, colour_shift_for, hdr_colour, sh_basis
-from nerf.fields.interp import (interpolate, line_lookup, plane_lookup, resample_plane, resample_volume, splat,
-                                splat_eager, volume_lookup)
+from nerf.fields.interp import (
+    interpolate,
+    line_lookup,
+    plane_lookup,
+    resample_plane,
+    resample_volume,
+    splat,
+    splat_eager,
+    volume_lookup,
+)
 
 
 def test_plane_lookup_matches_grid_sample():
@@ -59,8 +67,9 @@ def test_compiled_splat_equals_eager():
     torch.manual_seed(3)
     grad, weight = torch.randn(1000, 5), torch.rand(1000, 8)
     index = torch.randint(0, 77, (1000, 8))
-    torch.testing.assert_close(splat(grad, weight, index, 77), splat_eager(grad, weight, index, 77),
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        splat(grad, weight, index, 77), splat_eager(grad, weight, index, 77), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_resampling_is_exact_for_linear_functions():
@@ -72,8 +81,9 @@ def test_resampling_is_exact_for_linear_functions():
     x, y, z = torch.meshgrid(*(torch.linspace(-1, 1, n) for n in (3, 4, 5)), indexing="ij")
     vol = (x - 2 * y + 0.5 * z).reshape(-1, 1)
     x2, y2, z2 = torch.meshgrid(*(torch.linspace(-1, 1, n) for n in (5, 7, 9)), indexing="ij")
-    torch.testing.assert_close(resample_volume(vol, (3, 4, 5), (5, 7, 9)), (x2 - 2 * y2 + 0.5 * z2).reshape(-1, 1),
-                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(
+        resample_volume(vol, (3, 4, 5), (5, 7, 9)), (x2 - 2 * y2 + 0.5 * z2).reshape(-1, 1), rtol=1e-5, atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("name", sorted(ENCODERS))
@@ -103,13 +113,19 @@ def test_field_outputs_are_finite_and_positive():
     assert set(field.parameter_groups()) == {"density", "grid", "net"}
     field.grow((32, 24, 16))
     assert field.resolution == (32, 24, 16) and field.density_encoder.resolution == (16, 12, 8)
-    assert field.density(torch.zeros(0, 3)).shape == (0,) and field.colour(torch.zeros(0, 3), torch.zeros(0, 3)).shape == (0, 3)
+    assert field.density(torch.zeros(0, 3)).shape == (0,) and field.colour(
+        torch.zeros(0, 3), torch.zeros(0, 3)
+    ).shape == (0, 3)
 
 
 def test_hdr_colour_is_unbounded_above_but_finite():
     raw = torch.tensor([0.0, 10.0, 1e6], requires_grad=True)
     c = hdr_colour(raw)
-    assert float(c[1].detach()) > 100 and math.isfinite(float(c[2].detach())) and float(c[2].detach()) == pytest.approx(math.exp(COLOUR_MAX_LOG - 5))
+    assert (
+        float(c[1].detach()) > 100
+        and math.isfinite(float(c[2].detach()))
+        and float(c[2].detach()) == pytest.approx(math.exp(COLOUR_MAX_LOG - 5))
+    )
     c.sum().backward()
     assert bool(torch.isfinite(raw.grad).all())
     assert math.isclose(math.exp(colour_shift_for(0.07, "exp")), 0.07, rel_tol=1e-9)

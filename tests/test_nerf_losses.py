@@ -23,8 +23,16 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.losses import (bayer_one_hot, border_mask, distortion, l2, masked_mean, reweighted_l2, training_mask,
-                         weight_variance)
+from nerf.losses import (
+    bayer_one_hot,
+    border_mask,
+    distortion,
+    l2,
+    masked_mean,
+    reweighted_l2,
+    training_mask,
+    weight_variance,
+)
 from rawtool.raw.cfa import CFA_PATTERNS, bayer_mask, parse_cfa
 
 
@@ -119,8 +127,9 @@ def test_weight_variance_eq17_matches_numeric_integration_of_eq15():
         got = float(weight_variance(w[None], t0[None], t1[None], normalise=False)[0])
         assert math.isclose(got, expected, rel_tol=1e-3, abs_tol=1e-7)
         expected_normalised, _ = integrate_variance(w / w.sum(), t0, t1)
-        assert math.isclose(float(weight_variance(w[None], t0[None], t1[None])[0]), expected_normalised,
-                            rel_tol=1e-3, abs_tol=1e-7)
+        assert math.isclose(
+            float(weight_variance(w[None], t0[None], t1[None])[0]), expected_normalised, rel_tol=1e-3, abs_tol=1e-7
+        )
 
 
 def test_weight_variance_of_a_single_interval_is_uniform_variance():

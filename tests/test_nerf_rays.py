@@ -8,9 +8,22 @@ import pytest
 import torch
 
 from nerf.poses import average_pose
-from nerf.rays import (ContractedSpace, NDCSpace, contract, contracted_distance,
-                       contracted_space_for, distort, make_cameras, ndc_space_for, pixel_centres, pixel_rays,
-                       project, space_from_dict, uncontracted_distance, undistort)
+from nerf.rays import (
+    ContractedSpace,
+    NDCSpace,
+    contract,
+    contracted_distance,
+    contracted_space_for,
+    distort,
+    make_cameras,
+    ndc_space_for,
+    pixel_centres,
+    pixel_rays,
+    project,
+    space_from_dict,
+    uncontracted_distance,
+    undistort,
+)
 from rawtool.synth.cameras import camera_rays, forward_facing_cameras, look_at
 
 # (fx, fy, cx, cy), (k1, k2, p1, p2) of lenses as COLMAP's distorted models hold them
@@ -51,8 +64,12 @@ def test_opencv_distortion_formula():
     x, y = 0.3, -0.2
     r2 = x * x + y * y
     xd, yd = distort(torch.tensor(x), torch.tensor(y), torch.tensor([k1, k2, p1, p2]))
-    assert math.isclose(float(xd), x * (1 + k1 * r2 + k2 * r2**2) + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), rel_tol=1e-6)
-    assert math.isclose(float(yd), y * (1 + k1 * r2 + k2 * r2**2) + 2 * p2 * x * y + p1 * (r2 + 2 * y * y), rel_tol=1e-6)
+    assert math.isclose(
+        float(xd), x * (1 + k1 * r2 + k2 * r2**2) + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), rel_tol=1e-6
+    )
+    assert math.isclose(
+        float(yd), y * (1 + k1 * r2 + k2 * r2**2) + 2 * p2 * x * y + p1 * (r2 + 2 * y * y), rel_tol=1e-6
+    )
 
 
 @pytest.mark.parametrize("model", sorted(MODELS))

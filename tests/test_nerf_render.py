@@ -40,8 +40,9 @@ def test_weights_match_eq9_and_opacity_is_their_sum():
     torch.testing.assert_close(w.double(), reference_weights(sigma, delta), rtol=1e-5, atol=1e-7)
     out = composite(w, torch.rand(64, 32, 3), u0, u1, sigma, delta)
     torch.testing.assert_close(out.opacity, w.sum(-1), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(out.opacity.double(), 1 - torch.exp(-(sigma.double() * delta).sum(-1)), rtol=1e-5,
-                               atol=1e-7)
+    torch.testing.assert_close(
+        out.opacity.double(), 1 - torch.exp(-(sigma.double() * delta).sum(-1)), rtol=1e-5, atol=1e-7
+    )
 
 
 def test_log_transmittance_is_an_exclusive_sum():

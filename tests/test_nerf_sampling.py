@@ -17,8 +17,9 @@ def test_stratified_intervals_cover_the_ray_and_hold_their_points():
 
 
 def test_pack_keeps_order_and_counts():
-    keep = torch.tensor([[False, True, False, True, True], [False, False, False, False, False],
-                         [True, True, True, True, True]])
+    keep = torch.tensor(
+        [[False, True, False, True, True], [False, False, False, False, False], [True, True, True, True, True]]
+    )
     order, valid = pack(keep)
     assert order.shape == (3, 5)
     assert valid.sum(-1).tolist() == [3, 0, 5]

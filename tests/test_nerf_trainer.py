@@ -8,13 +8,11 @@ from dataclasses import replace
 
 import pytest
 import torch
+from conftest import BRACKETED, make_scene
 
-from nerf.trainer import (METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at,
-                          train)
+from nerf.trainer import METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at, train
 from rawtool.stages import bounds, ingest, poses
 from rawtool.stages import train as train_stage
-from conftest import make_scene
-
 
 
 def prepared(scene):
@@ -27,10 +25,23 @@ def prepared(scene):
 
 
 # A configuration small enough for tests: low resolution, few samples, small batches.
-SMALL = TrainConfig(steps=40, batch_rays=256, samples_per_ray=16, initial_resolution=(16, 12, 8),
-                    resolution=(32, 24, 16), growth=(20,), occupancy_resolution=(16, 16, 16), occupancy_start=8,
-                    occupancy_every=8, log_every=10, warmup_steps=5, lr_grid=0.1, lr_net=0.01,
-                    checkpoint_every_s=1e9, field_options={"colour_components": 4})
+SMALL = TrainConfig(
+    steps=40,
+    batch_rays=256,
+    samples_per_ray=16,
+    initial_resolution=(16, 12, 8),
+    resolution=(32, 24, 16),
+    growth=(20,),
+    occupancy_resolution=(16, 16, 16),
+    occupancy_start=8,
+    occupancy_every=8,
+    log_every=10,
+    warmup_steps=5,
+    lr_grid=0.1,
+    lr_net=0.01,
+    checkpoint_every_s=1e9,
+    field_options={"colour_components": 4},
+)
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +107,13 @@ def test_checkpoint_loads_for_rendering(small_scene, tmp_path):
     model = load_model(result.checkpoint)
     c2w = small_scene.data.cameras.c2w[0]
     origins = c2w[:3, 3].expand(5, 3)
-    dirs = (c2w[:3, :3] @ torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [-0.1, 0.0, 1.0],
-                                        [0.0, -0.1, 1.0]]).T).T
-    torch.testing.assert_close(model.render_chunks(origins, dirs)["rgb"], result.model.render_chunks(origins, dirs)["rgb"])
+    dirs = (
+        c2w[:3, :3]
+        @ torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [-0.1, 0.0, 1.0], [0.0, -0.1, 1.0]]).T
+    ).T
+    torch.testing.assert_close(
+        model.render_chunks(origins, dirs)["rgb"], result.model.render_chunks(origins, dirs)["rgb"]
+    )
 
 
 def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
@@ -116,8 +131,7 @@ def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
 
 def test_exposure_correction_recovers_a_miscalibration(tmp_path):
     """Clean views at two shutter speeds, the fast one miscalibrated by (0.89, 0.93, 0.75)."""
-    scene = make_scene(tmp_path / "scene", views=6, width=48, height=36, noise=False, shutters=[1 / 30, 1 / 120],
-                       miscalibration=[0.89, 0.93, 0.75], true_poses=True)
+    scene = make_scene(tmp_path / "scene", views=6, width=48, height=36, true_poses=True, **BRACKETED)
     bench = prepared(scene)
     assert bench.data.n_shutters == 2
     cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512)
@@ -129,6 +143,10 @@ def test_exposure_correction_recovers_a_miscalibration(tmp_path):
 
 
 def test_train_data_reference_shutter():
-    data = TrainData(cameras=None, targets=torch.zeros(3, 2, 2), ratio=torch.tensor([0.25, 1.0, 0.25]),
-                     shutter=torch.tensor([1, 0, 1]))
+    data = TrainData(
+        cameras=None,
+        targets=torch.zeros(3, 2, 2),
+        ratio=torch.tensor([0.25, 1.0, 0.25]),
+        shutter=torch.tensor([1, 0, 1]),
+    )
     assert data.n_shutters == 2 and data.reference_shutter == 0

@@ -10,8 +10,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import assert_one_line_error, make_scene, run_cli, shared_data
+
 from rawtool import geometry as g
 from rawtool.cameras import Cameras
 from rawtool.io import colmap
@@ -51,6 +51,7 @@ def _once(key, make):
 @pytest.fixture(scope="session")
 def demo_posed(tmp_path_factory):
     """The demo preset with 12 views, posed with the sequential matcher (forced)."""
+
     def make():
         scene = make_scene(tmp_path_factory.mktemp("demo_poses"), "demo", views=12)
         return scene, stage.run(scene, stage.PosesOptions(matcher="sequential"), progress=False)
@@ -81,6 +82,7 @@ def fern_posed(tmp_path_factory):
 
 
 # -- synthetic scenes against ground truth -------------------------------------------------------------
+
 
 def test_demo_registers_all_views_accurately(demo_posed):
     scene, m = demo_posed
@@ -175,6 +177,7 @@ def test_previews_from_raw_frames_when_a_scene_has_no_jpegs(tmp_path):
 
 # -- real photos ------------------------------------------------------------------------------------------
 
+
 def test_sceaux_castle_registers_all_11_images(tmp_path):
     scene = copy_images(shared_data("multiview", "sceaux_castle", "images"), tmp_path / "sceaux")
     m = stage.run(scene, stage.PosesOptions(max_image_size=800), progress=False)
@@ -201,6 +204,7 @@ def test_fern_camera_centres_agree_with_llff(fern_posed):
 
 
 # -- shipped poses ----------------------------------------------------------------------------------------
+
 
 def test_shipped_sparse_model_skips_colmap(demo_posed, tmp_path):
     src, _ = demo_posed
@@ -246,6 +250,7 @@ def test_shipped_poses_bounds_only(tmp_path):
 
 # -- exports in their consumers' conventions ------------------------------------------------------------------
 
+
 def test_poses_bounds_loads_as_llff_does(tmp_path):
     # camera at (1, 2, 3) looking along world +x with world +z up (OpenCV c2w columns right, down, forward)
     c2w = np.eye(4)
@@ -276,7 +281,15 @@ def test_transforms_json_loads_as_nerfstudio_does(tmp_path):
     camera = Cameras("OPENCV", 64, 48, (50.0, 51.0, 32.0, 24.0, 0.01, 0.0, 0.0, 0.0), c2w[None], ["a"])
     colmap.write_transforms_json(tmp_path / "transforms.json", camera, ["../images/a.jpg"])
     tf = json.loads((tmp_path / "transforms.json").read_text())
-    assert (tf["fl_x"], tf["fl_y"], tf["cx"], tf["cy"], tf["w"], tf["h"], tf["k1"]) == (50.0, 51.0, 32.0, 24.0, 64, 48, 0.01)
+    assert (tf["fl_x"], tf["fl_y"], tf["cx"], tf["cy"], tf["w"], tf["h"], tf["k1"]) == (
+        50.0,
+        51.0,
+        32.0,
+        24.0,
+        64,
+        48,
+        0.01,
+    )
     assert tf["camera_model"] == "OPENCV" and tf["frames"][0]["file_path"] == "../images/a.jpg"
     # nerfstudio's OPENCV holds COLMAP's one-term SIMPLE_RADIAL: its k is k1
     simple = Cameras("SIMPLE_RADIAL", 64, 48, (50.0, 32.0, 24.0, -0.02), c2w[None], ["a"])
@@ -300,9 +313,12 @@ def test_sequential_pairs_cover_neighbours_and_close_loops():
 
 # -- options and bad input --------------------------------------------------------------------------------
 
+
 def test_option_parsing():
     assert stage.parse_options(["1:init_min_num_inliers=50", "sift_peak_threshold=0.004"]) == {
-        "1": {"init_min_num_inliers": 50}, "all": {"sift_peak_threshold": 0.004}}
+        "1": {"init_min_num_inliers": 50},
+        "all": {"sift_peak_threshold": 0.004},
+    }
     cfg = stage.PosesOptions(options={"2": {"init_min_tri_angle": 1.0}})
     assert stage.attempt_options(cfg, 0) == {}
     assert stage.attempt_options(cfg, 1)["init_min_tri_angle"] == 1.0

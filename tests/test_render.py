@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import assert_one_line_error, make_scene, run_cli
+
 from nerf.views import render_image, resize_cameras
 from rawtool.cameras import Cameras
 from rawtool.io import images
@@ -104,8 +104,11 @@ def test_tonemap_rerenders_a_render_exr(rendered, tmp_path):
     r = run_cli("tonemap", exr, "-o", tmp_path / "x.png", "--exposure", m["figures"]["exposure_white"])
     assert r.exit_code == 0, r.output
     assert "camera-RGB EXR" in r.output
-    np.testing.assert_allclose(read_image(tmp_path / "x.png"),
-                               read_image(scene.artifact("render", "png", set="test", frame="view_000")), atol=1.5 / 255)
+    np.testing.assert_allclose(
+        read_image(tmp_path / "x.png"),
+        read_image(scene.artifact("render", "png", set="test", frame="view_000")),
+        atol=1.5 / 255,
+    )
 
 
 def test_video_decision_follows_the_encoder(rendered, trained_scene, monkeypatch):
@@ -139,8 +142,9 @@ def test_commands_before_training_fail_in_one_line(tmp_path):
     scene = make_scene(tmp_path / "s", views=3, width=32, height=24)
     ingest.run(scene, progress=False)
     for command in ("render", "eval", "defocus"):
-        assert_one_line_error(run_cli(command, scene.root, "-q"), "train/manifest.json: missing",
-                              f"rawtool train {scene.root}")
+        assert_one_line_error(
+            run_cli(command, scene.root, "-q"), "train/manifest.json: missing", f"rawtool train {scene.root}"
+        )
     assert not [p for p in scene.root.iterdir() if p.name.startswith(".")]
 
 

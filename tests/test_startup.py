@@ -7,7 +7,6 @@ import sys
 
 from conftest import make_scene
 
-
 CHILD = """
 import sys
 from rawtool.cli import main
@@ -19,8 +18,9 @@ finally:
 
 
 def imports_torch(*args) -> bool:
-    r = subprocess.run([sys.executable, "-c", CHILD.format(args=json.dumps([str(a) for a in args]))],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD.format(args=json.dumps([str(a) for a in args]))], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     return r.stdout.strip().splitlines()[-1] == "TORCH"
 
@@ -32,4 +32,3 @@ def test_the_raw_stages_and_status_never_import_torch(tmp_path):
     assert not imports_torch("bounds", root)
     assert not imports_torch("status", root)
     assert not imports_torch("train", "--help")
-

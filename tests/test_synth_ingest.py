@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 import tifffile
-
 from conftest import make_scene
+
 from rawtool.io.images import read_exr
 from rawtool.raw.cfa import mosaic, parse_cfa
 from rawtool.raw.noise import noise_profile
@@ -84,11 +84,36 @@ def test_linear_dng_needs_no_bayer_mask(tmp_path):
     scene.raw_dir.mkdir(parents=True)
     rng = np.random.default_rng(0)
     rgb = rng.integers(100, 4000, (16, 20, 3), dtype=np.uint16)
-    cm = [6018, 10000, -617, 10000, -965, 10000, -8645, 10000, 15881, 10000, 2975, 10000,
-          -1530, 10000, 1719, 10000, 7642, 10000]
-    tags = [(50706, 1, 4, bytes([1, 4, 0, 0]), True), (50714, 3, 1, (64,), True),
-            (50717, 3, 1, (4095,), True), (50721, 10, 9, tuple(cm), True), (50778, 3, 1, (21,), True),
-            (50728, 5, 3, (1, 2, 1, 1, 1, 2), True), (33434, 5, 1, (1, 100), True), (34855, 3, 1, (200,), True)]
+    cm = [
+        6018,
+        10000,
+        -617,
+        10000,
+        -965,
+        10000,
+        -8645,
+        10000,
+        15881,
+        10000,
+        2975,
+        10000,
+        -1530,
+        10000,
+        1719,
+        10000,
+        7642,
+        10000,
+    ]
+    tags = [
+        (50706, 1, 4, bytes([1, 4, 0, 0]), True),
+        (50714, 3, 1, (64,), True),
+        (50717, 3, 1, (4095,), True),
+        (50721, 10, 9, tuple(cm), True),
+        (50778, 3, 1, (21,), True),
+        (50728, 5, 3, (1, 2, 1, 1, 1, 2), True),
+        (33434, 5, 1, (1, 100), True),
+        (34855, 3, 1, (200,), True),
+    ]
     tifffile.imwrite(scene.raw_dir / "lin.dng", rgb, photometric=34892, extratags=tags)
     m = ingest.run(scene, progress=False)
     bayer, _, _, _ = scene.load_ingest()
@@ -98,8 +123,9 @@ def test_linear_dng_needs_no_bayer_mask(tmp_path):
 
 
 def test_sensor_artefacts_reach_the_saturation_mask(tmp_path):
-    scene = make_scene(tmp_path / "s", views=2, width=64, height=48, hot_pixels=7, saturated_row=True,
-                       emitters=0, brightness=0.2)
+    scene = make_scene(
+        tmp_path / "s", views=2, width=64, height=48, hot_pixels=7, saturated_row=True, emitters=0, brightness=0.2
+    )
     ingest.run(scene, progress=False)
     bayer, sat, _, m = scene.load_ingest()
     assert sat[:, 0, :].all() and np.allclose(bayer[:, 0, :], 1.0)  # the saturated first row
@@ -114,8 +140,12 @@ def test_noise_matches_the_recorded_noise_profile(tmp_path):
     bayer, _, frames, _ = scene.load_ingest()
     cams = json.loads(scene.artifact("synth", "cameras").read_text())
     shot, read = cams["noise_profile"]
-    clean = np.stack([mosaic(read_exr(scene.artifact("synth", "linear", view=v["name"]))[0], parse_cfa("RGGB"))
-                      for v in cams["views"]])
+    clean = np.stack(
+        [
+            mosaic(read_exr(scene.artifact("synth", "linear", view=v["name"]))[0], parse_cfa("RGGB"))
+            for v in cams["views"]
+        ]
+    )
     resid = (bayer - clean).ravel()
     x = clean.ravel()
     for lo, hi in np.quantile(x, [[0.0, 0.3], [0.7, 1.0]]):  # the darkest and brightest 30 %

@@ -27,9 +27,8 @@ def constant_texture(value=0.5):
 
 def pixel_centre_dirs(camera):
     """World directions of the pixel-centre rays (H×W×3), written out independently."""
-    j, i = np.mgrid[0:camera.height, 0:camera.width] + 0.5
-    d_cam = np.stack([(i - camera.cx) / camera.fx, (j - camera.cy) / camera.fy,
-                      np.ones_like(i)], axis=-1)
+    j, i = np.mgrid[0 : camera.height, 0 : camera.width] + 0.5
+    d_cam = np.stack([(i - camera.cx) / camera.fx, (j - camera.cy) / camera.fy, np.ones_like(i)], axis=-1)
     return np.einsum("ab,hwb->hwa", camera.c2w[:3, :3], d_cam)
 
 
@@ -38,8 +37,14 @@ def test_camera_json_round_trip():
     d = json.loads(json.dumps(camera.to_json()))
     back = cameras.Camera.from_json(d)
     assert np.array_equal(back.c2w, camera.c2w)
-    assert (back.fx, back.fy, back.cx, back.cy, back.width, back.height) == \
-        (camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+    assert (back.fx, back.fy, back.cx, back.cy, back.width, back.height) == (
+        camera.fx,
+        camera.fy,
+        camera.cx,
+        camera.cy,
+        camera.width,
+        camera.height,
+    )
 
 
 @pytest.mark.parametrize("make", [cameras.forward_facing_cameras, cameras.orbit_cameras])
@@ -103,7 +108,7 @@ def test_disc_radii_follow_the_inverse_cube_density():
     radii = textures.disc_radii(np.random.default_rng(0), 200_000, 2.0, 64.0)
     assert radii.min() >= 2.0 and radii.max() <= 64.0
     for r in (3.0, 8.0, 20.0):
-        cdf = (2.0 ** -2 - r ** -2) / (2.0 ** -2 - 64.0 ** -2)
+        cdf = (2.0**-2 - r**-2) / (2.0**-2 - 64.0**-2)
         assert abs(np.mean(radii <= r) - cdf) < 0.005
 
 
@@ -121,32 +126,42 @@ def test_surface_texture_is_rich_bounded_and_deterministic():
 
 
 def test_lambertian_shading_closed_form():
-    plane = Plane(origin=np.zeros(3), u_axis=np.array([1.0, 0, 0]), v_axis=np.array([0, 1.0, 0]),
-                  extent=(1.0, 1.0), texture=constant_texture(0.5), albedo=np.array([1.0, 0.8, 0.6]))
+    plane = Plane(
+        origin=np.zeros(3),
+        u_axis=np.array([1.0, 0, 0]),
+        v_axis=np.array([0, 1.0, 0]),
+        extent=(1.0, 1.0),
+        texture=constant_texture(0.5),
+        albedo=np.array([1.0, 0.8, 0.6]),
+    )
     world = World(surfaces=[plane])
     points = np.random.default_rng(0).uniform(-3, 3, size=(10, 3)) * [1, 1, 0]
     irradiance = world.ambient + world.directional * max(world.light_direction[2], 0)
     assert np.allclose(render.diffuse_radiance(world, plane, points), 0.5 * plane.albedo * irradiance)
     facing_away = dataclasses.replace(plane, u_axis=np.array([0, 1.0, 0]), v_axis=np.array([1.0, 0, 0]))
-    assert np.allclose(render.diffuse_radiance(world, facing_away, points),
-                       0.5 * plane.albedo * world.ambient)
+    assert np.allclose(render.diffuse_radiance(world, facing_away, points), 0.5 * plane.albedo * world.ambient)
 
 
 def test_sphere_and_plane_depths_are_closed_form():
-    sphere = Sphere(centre=np.zeros(3), radius=1.0, rotation=np.eye(3),
-                    texture=constant_texture(), albedo=np.ones(3))
+    sphere = Sphere(centre=np.zeros(3), radius=1.0, rotation=np.eye(3), texture=constant_texture(), albedo=np.ones(3))
     normal = np.array([0.2, -1.0, 0.3]) / np.linalg.norm([0.2, -1.0, 0.3])
     u_axis = np.cross(normal, [0, 0, 1.0])
     u_axis /= np.linalg.norm(u_axis)
-    plane = Plane(origin=np.array([0, 3.0, 0]), u_axis=u_axis, v_axis=np.cross(normal, u_axis),
-                  extent=(1.0, 1.0), texture=constant_texture(), albedo=np.ones(3))
+    plane = Plane(
+        origin=np.array([0, 3.0, 0]),
+        u_axis=u_axis,
+        v_axis=np.cross(normal, u_axis),
+        extent=(1.0, 1.0),
+        texture=constant_texture(),
+        albedo=np.ones(3),
+    )
     eye = np.array([0.0, -5.0, 0.0])
     camera = cameras.camera_from_fov(cameras.look_at(eye, np.zeros(3)), 65, 49, 60.0)
     _, depth = render.render_view(World(surfaces=[plane, sphere]), camera, supersample=1)
     assert depth[24, 32] == pytest.approx(4.0)  # the centre ray meets the sphere head-on
     d = pixel_centre_dirs(camera)
     a, b, c = np.sum(d * d, -1), d @ eye, eye @ eye - 1.0
-    disc = b ** 2 - a * c
+    disc = b**2 - a * c
     t_sphere = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
     t_plane = ((plane.origin - eye) @ normal) / (d @ normal)
     assert np.isinf(t_sphere).any() and np.isfinite(t_sphere).any()
@@ -155,8 +170,13 @@ def test_sphere_and_plane_depths_are_closed_form():
 
 def test_rotated_box_depth_matches_ray_marching():
     rotation = cameras.look_at(np.zeros(3), [0.3, 1.0, 0.5], roll_deg=30)[:3, :3]
-    box = Box(centre=np.array([0.2, 0.0, -0.1]), rotation=rotation, half_size=np.array([0.8, 0.4, 0.6]),
-              texture=constant_texture(), albedo=np.ones(3))
+    box = Box(
+        centre=np.array([0.2, 0.0, -0.1]),
+        rotation=rotation,
+        half_size=np.array([0.8, 0.4, 0.6]),
+        texture=constant_texture(),
+        albedo=np.ones(3),
+    )
     eye = np.array([0.5, -4.0, 1.0])
     camera = cameras.camera_from_fov(cameras.look_at(eye, np.zeros(3)), 24, 18, 40.0)
     _, depth = render.render_view(World(surfaces=[box]), camera, supersample=1)
@@ -194,8 +214,7 @@ def test_layouts_hold_4_to_6_separate_spheres_and_boxes(forward_world, orbit_wor
         assert 0 < u < 240 and 0 < v < 180 and z[0] > 0
 
 
-@pytest.mark.parametrize("layout, make", [("forward", cameras.forward_facing_cameras),
-                                          ("360", cameras.orbit_cameras)])
+@pytest.mark.parametrize("layout, make", [("forward", cameras.forward_facing_cameras), ("360", cameras.orbit_cameras)])
 def test_every_ray_of_a_layout_hits_a_lit_surface(layout, make, forward_world, orbit_world):
     world = dataclasses.replace(forward_world if layout == "forward" else orbit_world, emitters=[])
     for view in make(8, 96, 72, seed=7):
@@ -211,8 +230,12 @@ def test_supersampling_is_the_mean_of_subpixel_renders(forward_world):
     rgb, depth = render.render_view(forward_world, camera, supersample=2)
     offsets = render.subpixel_offsets(2)
     assert sorted(map(tuple, offsets)) == [(-0.25, -0.25), (-0.25, 0.25), (0.25, -0.25), (0.25, 0.25)]
-    subpixel = [render.render_view(forward_world, dataclasses.replace(
-        camera, cx=camera.cx - du, cy=camera.cy - dv), supersample=1) for du, dv in offsets]
+    subpixel = [
+        render.render_view(
+            forward_world, dataclasses.replace(camera, cx=camera.cx - du, cy=camera.cy - dv), supersample=1
+        )
+        for du, dv in offsets
+    ]
     assert np.allclose(rgb, np.mean([s[0] for s in subpixel], axis=0), atol=1e-6)
     _, centre_depth = render.render_view(forward_world, camera, supersample=1)
     assert np.array_equal(depth, centre_depth)
@@ -241,8 +264,9 @@ def test_emitters_are_seen_by_the_reference_views(forward_world):
 
 
 def test_is_visible_detects_an_occluder():
-    blocker = Sphere(centre=np.array([0.0, 2.0, 0.0]), radius=0.5, rotation=np.eye(3),
-                     texture=constant_texture(), albedo=np.ones(3))
+    blocker = Sphere(
+        centre=np.array([0.0, 2.0, 0.0]), radius=0.5, rotation=np.eye(3), texture=constant_texture(), albedo=np.ones(3)
+    )
     world = World(surfaces=[blocker])
     eye = np.zeros(3)
     assert not is_visible(world, eye, np.array([0.0, 4.0, 0.0]), 0.05)

@@ -9,13 +9,22 @@ import colour
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
-
 from conftest import make_scene, needs_compiler
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from rawtool.io.images import read_image
 from rawtool.raw.kernels import native_kernels
-from rawtool.raw.tonemap import (exposure_white, linear_rgb, linear_rgb_array, log_curve, percentile, reinhard,
-                                 srgb_encode, tonemap)
+from rawtool.raw.tonemap import (
+    exposure_white,
+    linear_rgb,
+    linear_rgb_array,
+    log_curve,
+    percentile,
+    reinhard,
+    srgb_encode,
+    tonemap,
+)
 
 
 def test_srgb_matches_colour_science():
@@ -30,8 +39,9 @@ def test_srgb_of_numpy_arrays_is_numpy_and_equals_the_tensor_one():
         ours = srgb_encode(z.astype(dtype))
         assert isinstance(ours, np.ndarray) and ours.dtype == dtype
         np.testing.assert_allclose(ours, srgb_encode(torch.from_numpy(z.astype(dtype))).numpy(), rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(srgb_encode(z[z >= 0]), colour.cctf_encoding(z[z >= 0].astype(np.float64), "sRGB"),
-                               atol=2e-7, rtol=1e-6)
+    np.testing.assert_allclose(
+        srgb_encode(z[z >= 0]), colour.cctf_encoding(z[z >= 0].astype(np.float64), "sRGB"), atol=2e-7, rtol=1e-6
+    )
 
 
 def test_srgb_branches_meet_at_the_threshold():
@@ -187,8 +197,13 @@ def test_tonemap_of_a_dng_and_ingest_never_import_torch(two_view_scene, tmp_path
     needs_compiler()
     dng = two_view_scene.raw_files()[0]
     env = {k: v for k, v in os.environ.items() if k != "RAWTOOL_NATIVE"}
-    done = subprocess.run([sys.executable, "-c", TORCH_FREE, str(dng), str(tmp_path / "x.png"),
-                           str(two_view_scene.root)], capture_output=True, text=True, timeout=120, env=env)
+    done = subprocess.run(
+        [sys.executable, "-c", TORCH_FREE, str(dng), str(tmp_path / "x.png"), str(two_view_scene.root)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("C kernels "), done.stdout
     assert read_image(tmp_path / "x.png").shape == (48, 64, 3)

@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import make_scene
+
 from rawtool.scene import Scene
 from rawtool.stages import bounds, ingest, poses, report, train
 
@@ -63,8 +63,22 @@ def test_training_stops_at_its_time_budget(posed, tmp_path):
 
 
 def test_interrupted_training_resumes(posed, tmp_path):
-    args = [RAWTOOL, "train", str(posed.root), "--steps", "400", "--time-budget", "0", "--seed", "3", "-q",
-            "--eval-every", "1000", "--checkpoint-every", "3"]
+    args = [
+        RAWTOOL,
+        "train",
+        str(posed.root),
+        "--steps",
+        "400",
+        "--time-budget",
+        "0",
+        "--seed",
+        "3",
+        "-q",
+        "--eval-every",
+        "1000",
+        "--checkpoint-every",
+        "3",
+    ]
     p = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
     partial = posed.root / ".train.partial" / "checkpoint.pt"
     deadline = time.time() + 120

@@ -61,20 +61,34 @@ def make_encoder(name: str, resolution, components: int, generator=None, **optio
 
 
 class Field(torch.nn.Module):
-    def __init__(self, resolution=(256, 192, 128), density: str = "grid", colour: str = "vm",
-                 density_components: int = 1, colour_components: int = 16, density_ratio=0.5,
-                 sh_degree: int = 0, colour_activation: str = "exp", density_shift: float = -4.0,
-                 density_scale: float = 100.0, density_options=None, colour_options=None, generator=None):
+    def __init__(
+        self,
+        resolution=(256, 192, 128),
+        density: str = "grid",
+        colour: str = "vm",
+        density_components: int = 1,
+        colour_components: int = 16,
+        density_ratio=0.5,
+        sh_degree: int = 0,
+        colour_activation: str = "exp",
+        density_shift: float = -4.0,
+        density_scale: float = 100.0,
+        density_options=None,
+        colour_options=None,
+        generator=None,
+    ):
         super().__init__()
         self.resolution = tuple(int(r) for r in resolution)
         self.density_ratio, self.density_shift, self.density_scale = density_ratio, density_shift, density_scale
-        self.density_encoder = make_encoder(density, scaled(self.resolution, density_ratio), density_components,
-                                            generator, **(density_options or {}))
+        self.density_encoder = make_encoder(
+            density, scaled(self.resolution, density_ratio), density_components, generator, **(density_options or {})
+        )
         if density == "grid":
             with torch.no_grad():
                 self.density_encoder.table.zero_()  # uniform initial fog
-        self.colour_encoder = make_encoder(colour, self.resolution, colour_components, generator,
-                                           **(colour_options or {}))
+        self.colour_encoder = make_encoder(
+            colour, self.resolution, colour_components, generator, **(colour_options or {})
+        )
         self.head = ColourHead(self.colour_encoder.out_features, sh_degree, colour_activation, generator)
 
     def density(self, points):

@@ -36,16 +36,29 @@ def hashed_lookup(points, resolution: int, table_size: int):
 
 
 class HashFeatures(torch.nn.Module):
-    def __init__(self, resolution, components: int = 16, levels: int = 16, features: int = 2,
-                 log2_table: int = 19, base_resolution: int = 16, hidden: int = 64, generator=None):
+    def __init__(
+        self,
+        resolution,
+        components: int = 16,
+        levels: int = 16,
+        features: int = 2,
+        log2_table: int = 19,
+        base_resolution: int = 16,
+        hidden: int = 64,
+        generator=None,
+    ):
         super().__init__()
         self.resolution = tuple(int(r) for r in resolution)
         self.levels = level_resolutions(base_resolution, max(self.resolution), levels)
         self.table_size = 2**log2_table
         self.table = torch.nn.Parameter(
-            (torch.rand(levels * self.table_size, features, generator=generator) * 2 - 1) * 1e-4)
-        self.mlp = torch.nn.Sequential(seeded_linear(levels * features, hidden, generator), torch.nn.ReLU(),
-                                       seeded_linear(hidden, components, generator))
+            (torch.rand(levels * self.table_size, features, generator=generator) * 2 - 1) * 1e-4
+        )
+        self.mlp = torch.nn.Sequential(
+            seeded_linear(levels * features, hidden, generator),
+            torch.nn.ReLU(),
+            seeded_linear(hidden, components, generator),
+        )
 
     @property
     def out_features(self) -> int:

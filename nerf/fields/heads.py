@@ -44,8 +44,13 @@ def sh_basis(dirs, degree: int):
         out += [(-c1 * y)[:, None], (c1 * z)[:, None], (-c1 * x)[:, None]]
     if degree >= 2:
         c2 = [1.0925484305920792, 0.31539156525252005, 0.5462742152960396]
-        out += [(c2[0] * x * y)[:, None], (-c2[0] * y * z)[:, None], (c2[1] * (3 * z * z - 1))[:, None],
-                (-c2[0] * x * z)[:, None], (c2[2] * (x * x - y * y))[:, None]]
+        out += [
+            (c2[0] * x * y)[:, None],
+            (-c2[0] * y * z)[:, None],
+            (c2[1] * (3 * z * z - 1))[:, None],
+            (-c2[0] * x * z)[:, None],
+            (c2[2] * (x * x - y * y))[:, None],
+        ]
     return torch.cat(out, -1)
 
 

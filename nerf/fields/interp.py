@@ -67,8 +67,9 @@ class _Interpolate(torch.autograd.Function):
             crow = torch.arange(0, n * k + 1, k, device=table.device)
             with warnings.catch_warnings():  # CSR tensors are "beta"; this one product is stable
                 warnings.simplefilter("ignore", UserWarning)
-                matrix = torch.sparse_csr_tensor(crow, index.reshape(-1), weight.reshape(-1), (n, table.shape[0]),
-                                                 check_invariants=False)
+                matrix = torch.sparse_csr_tensor(
+                    crow, index.reshape(-1), weight.reshape(-1), (n, table.shape[0]), check_invariants=False
+                )
             return matrix @ table
         return (table[index] * weight[..., None]).sum(1)
 
@@ -127,8 +128,9 @@ def resample_plane(table, shape, new_shape):
     """A plane table (na·nb, C) of vertex shape (na, nb) resampled bilinearly to `new_shape`."""
     (na, nb), c = shape, table.shape[1]
     image = table.T.reshape(1, c, nb, na)
-    image = torch.nn.functional.interpolate(image, size=(new_shape[1], new_shape[0]), mode="bilinear",
-                                            align_corners=True)
+    image = torch.nn.functional.interpolate(
+        image, size=(new_shape[1], new_shape[0]), mode="bilinear", align_corners=True
+    )
     return image.reshape(c, -1).T.contiguous()
 
 

@@ -35,8 +35,9 @@ def block_offsets(shapes) -> list[int]:
 def resample_blocks(table, shapes, new_shapes):
     """A table of stacked plane blocks resampled block by block."""
     offsets = block_offsets(shapes)
-    return torch.cat([resample_plane(table[offsets[i]:offsets[i + 1]], shapes[i], new_shapes[i])
-                      for i in range(len(shapes))])
+    return torch.cat(
+        [resample_plane(table[offsets[i] : offsets[i + 1]], shapes[i], new_shapes[i]) for i in range(len(shapes))]
+    )
 
 
 class VMFeatures(torch.nn.Module):

@@ -11,15 +11,17 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import OpenImageIO as oiio
-import pycolmap
 
 from rawtool.cameras import CAMERA_MODELS, Cameras  # noqa: F401  (CAMERA_MODELS: the models `poses` offers)
 from rawtool.errors import RawtoolError
 from rawtool.geometry import c2w_to_llff, c2w_to_opengl, llff_to_c2w
 from rawtool.scene import atomic_path
+
+if TYPE_CHECKING:
+    import pycolmap
 
 # The options a mapping attempt may set: our name → (options object, attribute).
 # "pipeline" is IncrementalPipelineOptions, "mapper" its .mapper, "sift" the extraction's .sift.
@@ -44,6 +46,8 @@ FEATURE_OPTIONS = tuple(k for k, (where, _, _) in ATTEMPT_OPTIONS.items() if whe
 def quiet_colmap(level: int = 3):
     """Raise COLMAP's log threshold (glog: 0 info, 1 warning, 2 error, 3 fatal) for the block:
     the stages report outcomes themselves, in one line each."""
+    import pycolmap
+
     old = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = level
     try:
@@ -54,14 +58,16 @@ def quiet_colmap(level: int = 3):
 
 # -- feature extraction and matching -------------------------------------------------------------
 
+
 def decoded_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image that decodes without error. Decoders fill a truncated JPEG
     with grey and only flag it, so that flag is checked too: COLMAP would match the grey."""
+    import OpenImageIO as oiio
+
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         first = (oiio.geterror().strip().splitlines() or ["unknown format"])[0]
-        raise RawtoolError(f"{path}: unreadable image ({first}); "
-                           "remove it or replace it with a valid JPEG/PNG")
+        raise RawtoolError(f"{path}: unreadable image ({first}); remove it or replace it with a valid JPEG/PNG")
     try:
         pixels = inp.read_image(format="uint8")
         problem = inp.geterror() if inp.has_error else ("no pixel data" if pixels is None else "")
@@ -70,30 +76,39 @@ def decoded_size(path: Path) -> tuple[int, int]:
         inp.close()
     if problem:
         problem = problem.strip().splitlines()[0].split(' ("')[0]  # the first error, without the path
-        raise RawtoolError(f"{path}: unreadable image ({problem}); remove it or replace it "
-                           "with a valid JPEG/PNG")
+        raise RawtoolError(f"{path}: unreadable image ({problem}); remove it or replace it with a valid JPEG/PNG")
     return int(spec.width), int(spec.height)
 
 
 # -------------------------------------------------------------
 
-def extract_features(database: Path, image_dir: Path, names: list[str], camera_model: str,
-                     max_image_size: int, options: dict) -> None:
+
+def extract_features(
+    database: Path, image_dir: Path, names: list[str], camera_model: str, max_image_size: int, options: dict
+) -> None:
     """SIFT features of `names` in `image_dir` into `database`, one camera shared by all images.
 
     `max_image_size` (pixels, longest side; ≤ 0 for full size) downsamples for SIFT only:
     COLMAP scales keypoints back to the full image, so intrinsics stay in full-size pixels.
     `options` may set the `sift_*` keys of ATTEMPT_OPTIONS.
     """
+    import pycolmap
+
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(max_image_size) if max_image_size and max_image_size > 0 else -1
     _apply(options, sift=extraction.sift)
     with quiet_colmap():
-        pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction,
-                                  device=pycolmap.Device.cpu)
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
 
 
 def sequential_pairs(n: int, overlap: int = 10, loop_period: int = 10) -> list[tuple[int, int]]:
@@ -117,25 +132,36 @@ def sequential_pairs(n: int, overlap: int = 10, loop_period: int = 10) -> list[t
     return sorted(pairs)
 
 
-def match_features(database: Path, names: list[str], matcher: str, seed: int, work_dir: Path,
-                   overlap: int = 10, loop_period: int = 10) -> int:
+def match_features(
+    database: Path, names: list[str], matcher: str, seed: int, work_dir: Path, overlap: int = 10, loop_period: int = 10
+) -> int:
     """Match and geometrically verify features in `database`: 'exhaustive' (every pair) or
     'sequential' (`sequential_pairs`); RANSAC seeded with `seed`. Returns the number of
     verified image pairs."""
+    import pycolmap
+
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = int(seed)
     matching = pycolmap.FeatureMatchingOptions()
     with quiet_colmap():
         if matcher == "exhaustive":
-            pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification,
-                                      device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(
+                database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+            )
         elif matcher == "sequential":
             pair_file = Path(work_dir) / "pairs.txt"
-            pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in sequential_pairs(len(names), overlap, loop_period)))
+            pair_file.write_text(
+                "".join(f"{names[i]} {names[j]}\n" for i, j in sequential_pairs(len(names), overlap, loop_period))
+            )
             pairing = pycolmap.ImportedPairingOptions()
             pairing.match_list_path = str(pair_file)
-            pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                                       verification_options=verification, device=pycolmap.Device.cpu)
+            pycolmap.match_image_pairs(
+                database,
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
         else:
             raise ValueError(f"unknown matcher {matcher!r}")
     return verified_pairs(database)
@@ -144,6 +170,8 @@ def match_features(database: Path, names: list[str], matcher: str, seed: int, wo
 def verified_pairs(database: Path) -> int:
     """Image pairs with a verified two-view geometry (inlier matches; COLMAP also keeps rows
     for pairs that failed verification, which `num_verified_image_pairs` counts)."""
+    import pycolmap
+
     with pycolmap.Database.open(database) as db:
         _, inliers = db.read_two_view_geometry_num_inliers()
     return sum(1 for n in inliers if n > 0)
@@ -151,11 +179,14 @@ def verified_pairs(database: Path) -> int:
 
 # -- mapping ------------------------------------------------------------------------------------------
 
+
 def map_incremental(database: Path, image_dir: Path, out_dir: Path, seed: int, options: dict):
     """COLMAP's incremental mapper with `random_seed=seed` and the mapper / pipeline keys of
     ATTEMPT_OPTIONS in `options`. Returns the reconstruction with the most registered images
     (then the lowest mean reprojection error), or None when no model was built (COLMAP
     returns an empty result, e.g. "no good initial image pair")."""
+    import pycolmap
+
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.random_seed = int(seed)
     pipeline.mapper.random_seed = int(seed)
@@ -181,8 +212,11 @@ def _apply(options: dict, **targets) -> None:
 
 # -- models ---------------------------------------------------------------------------------------------
 
+
 def read_model(path: Path) -> pycolmap.Reconstruction:
     """A COLMAP model folder (binary or text `cameras`, `images`, `points3D`)."""
+    import pycolmap
+
     path = Path(path)
     if not any((path / f"images{ext}").is_file() for ext in (".bin", ".txt")):
         raise RawtoolError(f"{path}: not a COLMAP model (no images.bin or images.txt)")
@@ -218,8 +252,14 @@ def model_cameras(reconstruction: pycolmap.Reconstruction) -> Cameras:
     camera = reconstruction.cameras[min(reconstruction.cameras)]
     poses = {Path(n).stem: m for n, m in model_poses(reconstruction).items()}
     names = sorted(poses)
-    return Cameras(camera.model_name, camera.width, camera.height, tuple(camera.params),
-                   np.stack([poses[n] for n in names]) if names else np.zeros((0, 4, 4)), names)
+    return Cameras(
+        camera.model_name,
+        camera.width,
+        camera.height,
+        tuple(camera.params),
+        np.stack([poses[n] for n in names]) if names else np.zeros((0, 4, 4)),
+        names,
+    )
 
 
 def model_camera(reconstruction: pycolmap.Reconstruction) -> dict:
@@ -230,13 +270,19 @@ def model_camera(reconstruction: pycolmap.Reconstruction) -> dict:
 def model_from_cameras(cameras: Cameras, image_names=None) -> pycolmap.Reconstruction:
     """A COLMAP model (no 3D points) of the cameras: camera 1, image i + 1 named
     `image_names[i]` (default: the view names) with its pose."""
+    import pycolmap
+
     names = list(image_names) if image_names is not None else list(cameras.names)
     rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(model=cameras.model, width=cameras.width, height=cameras.height,
-                                                    params=list(cameras.params), camera_id=1))
+    rec.add_camera_with_trivial_rig(
+        pycolmap.Camera(
+            model=cameras.model, width=cameras.width, height=cameras.height, params=list(cameras.params), camera_id=1
+        )
+    )
     for i, (name, c2w) in enumerate(zip(names, cameras.c2w)):
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=i + 1),
-                                         pycolmap.Rigid3d(np.linalg.inv(c2w)[:3]))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=name, camera_id=1, image_id=i + 1), pycolmap.Rigid3d(np.linalg.inv(c2w)[:3])
+        )
     return rec
 
 
@@ -259,6 +305,7 @@ def observed_points(reconstruction: pycolmap.Reconstruction) -> dict[str, dict[s
 
 
 # -- LLFF and nerfstudio files --------------------------------------------------------------------------
+
 
 def write_poses_bounds(path: Path, cameras: Cameras, near_far: np.ndarray) -> None:
     """LLFF `poses_bounds.npy` of the cameras: N×17 rows (3×5 `[R | t | hwf]` flattened
@@ -284,8 +331,9 @@ def read_poses_bounds(path: Path) -> tuple[Cameras, np.ndarray]:
         raise RawtoolError(f"{path}: expected N×17 LLFF rows, got shape {rows.shape}")
     c2w, hwf = llff_to_c2w(rows[:, :15])
     h, w, f = (float(x) for x in hwf[0])
-    cameras = Cameras("PINHOLE", int(round(w)), int(round(h)), (f, f, w / 2, h / 2), c2w,
-                      [str(i) for i in range(len(rows))])
+    cameras = Cameras(
+        "PINHOLE", int(round(w)), int(round(h)), (f, f, w / 2, h / 2), c2w, [str(i) for i in range(len(rows))]
+    )
     return cameras, rows[:, 15:17].copy()
 
 
@@ -299,11 +347,20 @@ def write_transforms_json(path: Path, cameras: Cameras, file_paths: list[str], e
     k1, k2, p1, p2 = cameras.distortion
     obj = {
         "camera_model": "OPENCV",
-        "fl_x": cameras.fx, "fl_y": cameras.fy, "cx": cameras.cx, "cy": cameras.cy,
-        "w": cameras.width, "h": cameras.height, "k1": k1, "k2": k2, "p1": p1, "p2": p2,
+        "fl_x": cameras.fx,
+        "fl_y": cameras.fy,
+        "cx": cameras.cx,
+        "cy": cameras.cy,
+        "w": cameras.width,
+        "h": cameras.height,
+        "k1": k1,
+        "k2": k2,
+        "p1": p1,
+        "p2": p2,
         **(extra or {}),
-        "frames": [{"file_path": fp, "transform_matrix": c2w_to_opengl(m).tolist()}
-                   for fp, m in zip(file_paths, cameras.c2w)],
+        "frames": [
+            {"file_path": fp, "transform_matrix": c2w_to_opengl(m).tolist()} for fp, m in zip(file_paths, cameras.c2w)
+        ],
     }
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(obj, indent=2) + "\n")

@@ -39,26 +39,62 @@ D65 = 21
 # EXIF LightSource codes: exiftool's name and the temperature (K) the DNG SDK gives them
 # (dng_camera_profile.cpp, IlluminantToTemperature); 0 K = no temperature.
 ILLUMINANTS = {
-    0: ("Unknown", 0), 1: ("Daylight", 5500), 2: ("Fluorescent", 4150),
-    3: ("Tungsten (Incandescent)", 2850), 4: ("Flash", 5500), 9: ("Fine Weather", 5500),
-    10: ("Cloudy", 6500), 11: ("Shade", 7500), 12: ("Daylight Fluorescent", 6400),
-    13: ("Day White Fluorescent", 5050), 14: ("Cool White Fluorescent", 4150),
-    15: ("White Fluorescent", 3525), 16: ("Warm White Fluorescent", 2925),
-    17: ("Standard Light A", 2850), 18: ("Standard Light B", 5500), 19: ("Standard Light C", 6500),
-    20: ("D55", 5500), 21: ("D65", 6500), 22: ("D75", 7500), 23: ("D50", 5000),
-    24: ("ISO Studio Tungsten", 3200), 255: ("Other", 0),
+    0: ("Unknown", 0),
+    1: ("Daylight", 5500),
+    2: ("Fluorescent", 4150),
+    3: ("Tungsten (Incandescent)", 2850),
+    4: ("Flash", 5500),
+    9: ("Fine Weather", 5500),
+    10: ("Cloudy", 6500),
+    11: ("Shade", 7500),
+    12: ("Daylight Fluorescent", 6400),
+    13: ("Day White Fluorescent", 5050),
+    14: ("Cool White Fluorescent", 4150),
+    15: ("White Fluorescent", 3525),
+    16: ("Warm White Fluorescent", 2925),
+    17: ("Standard Light A", 2850),
+    18: ("Standard Light B", 5500),
+    19: ("Standard Light C", 6500),
+    20: ("D55", 5500),
+    21: ("D65", 6500),
+    22: ("D75", 7500),
+    23: ("D50", 5000),
+    24: ("ISO Studio Tungsten", 3200),
+    255: ("Other", 0),
 }
 DECODABLE_COMPRESSIONS = {1, 7}  # uncompressed, lossless JPEG: what LibRaw decodes for integer DNGs
 COMPRESSION_NAMES = {8: "Deflate", 9: "GoPro VC-5", 34892: "lossy JPEG", 52546: "JPEG XL"}
 
-LAYOUT_TAGS = ("ImageWidth", "ImageLength", "BitsPerSample", "Compression",
-               "PhotometricInterpretation", "CFARepeatPatternDim", "CFAPattern", "CFAPlaneColor",
-               "ActiveArea")
-METADATA_TAGS = ("BlackLevel", "BlackLevelRepeatDim", "BlackLevelDeltaH", "BlackLevelDeltaV",
-                 "WhiteLevel", "AsShotNeutral", "ColorMatrix1", "ColorMatrix2",
-                 "CalibrationIlluminant1", "CalibrationIlluminant2", "ExposureTime",
-                 "ISOSpeedRatings", "BaselineExposure", "NoiseProfile", "Make", "Model",
-                 "UniqueCameraModel")
+LAYOUT_TAGS = (
+    "ImageWidth",
+    "ImageLength",
+    "BitsPerSample",
+    "Compression",
+    "PhotometricInterpretation",
+    "CFARepeatPatternDim",
+    "CFAPattern",
+    "CFAPlaneColor",
+    "ActiveArea",
+)
+METADATA_TAGS = (
+    "BlackLevel",
+    "BlackLevelRepeatDim",
+    "BlackLevelDeltaH",
+    "BlackLevelDeltaV",
+    "WhiteLevel",
+    "AsShotNeutral",
+    "ColorMatrix1",
+    "ColorMatrix2",
+    "CalibrationIlluminant1",
+    "CalibrationIlluminant2",
+    "ExposureTime",
+    "ISOSpeedRatings",
+    "BaselineExposure",
+    "NoiseProfile",
+    "Make",
+    "Model",
+    "UniqueCameraModel",
+)
 TEXT_TAGS = {"Make", "Model", "UniqueCameraModel"}
 EXIFTOOL_NAMES = {"ISO": "ISOSpeedRatings", "PhotographicSensitivity": "ISOSpeedRatings"}
 METADATA_FIX = "re-export the raw with its metadata or pass an exiftool -json sidecar that has it"
@@ -89,8 +125,10 @@ class RawMetadata:
 
     def to_json(self) -> dict:
         """The fields as plain JSON types (arrays become nested lists)."""
-        return {name: value.tolist() if isinstance(value, np.ndarray) else value
-                for name, value in dataclasses.asdict(self).items()}
+        return {
+            name: value.tolist() if isinstance(value, np.ndarray) else value
+            for name, value in dataclasses.asdict(self).items()
+        }
 
 
 def read_metadata(path, sidecar=None) -> RawMetadata:
@@ -128,24 +166,44 @@ def read_pixels(path, meta: RawMetadata) -> np.ndarray:
     with _open_tiff(path) as (tiff, _):
         raw = _raw_ifd(tiff.pages.first, path)
         _check_pixel_data(raw, path)
-        pixels = (_tifffile_linear_pixels(raw, _file_tags(tiff, path), path)
-                  if meta.linear and raw.compression == 1 else None)
+        pixels = (
+            _tifffile_linear_pixels(raw, _file_tags(tiff, path), path) if meta.linear and raw.compression == 1 else None
+        )
     if pixels is None:
         pixels = _libraw_pixels(path, meta.linear)
     expected = (meta.height, meta.width, 3) if meta.linear else (meta.height, meta.width)
     if pixels.shape != expected:
-        raise RawtoolError(f"{path}: decoded {pixels.shape} pixels but the tags give "
-                           f"{expected}: the size or ActiveArea tags are inconsistent")
+        raise RawtoolError(
+            f"{path}: decoded {pixels.shape} pixels but the tags give "
+            f"{expected}: the size or ActiveArea tags are inconsistent"
+        )
     if not pixels.any():
-        raise RawtoolError(f"{path}: all pixels are 0: pixel data missing or stripped "
-                           "(a metadata-only file?); use the original raw file")
+        raise RawtoolError(
+            f"{path}: all pixels are 0: pixel data missing or stripped "
+            "(a metadata-only file?); use the original raw file"
+        )
     return pixels
 
 
-def write_dng(path, mosaic, *, cfa_pattern, black_level, white_level, as_shot_neutral,
-              color_matrix1, color_matrix2, calibration_illuminants=(17, 21), exposure_time,
-              iso, noise_profile=None, baseline_exposure=0.0, make="rawtool", model="synthetic",
-              active_area=None) -> None:
+def write_dng(
+    path,
+    mosaic,
+    *,
+    cfa_pattern,
+    black_level,
+    white_level,
+    as_shot_neutral,
+    color_matrix1,
+    color_matrix2,
+    calibration_illuminants=(17, 21),
+    exposure_time,
+    iso,
+    noise_profile=None,
+    baseline_exposure=0.0,
+    make="rawtool",
+    model="synthetic",
+    active_area=None,
+) -> None:
     """Write the uint16 H×W `mosaic` (the whole sensor) as a CFA DNG 1.4, atomically.
 
     `cfa_pattern` (a name such as 'RGGB' or a channel-index array) and `black_level` (scalar or
@@ -191,8 +249,7 @@ def write_dng(path, mosaic, *, cfa_pattern, black_level, white_level, as_shot_ne
     ]
     extratags = [_extratag(*entry) for entry in entries if entry[2] is not None]
     with atomic_path(Path(path)) as temporary:
-        tifffile.imwrite(temporary, mosaic, photometric=CFA, extratags=extratags, metadata=None,
-                         software="rawtool")
+        tifffile.imwrite(temporary, mosaic, photometric=CFA, extratags=extratags, metadata=None, software="rawtool")
 
 
 class _LogMessages(logging.Handler):
@@ -222,8 +279,10 @@ def _open_tiff(path):
         raise
     except Exception as error:  # tifffile raises errors of many types on corrupt files
         reason = " ".join(f"{type(error).__name__}: {error}".split())
-        raise RawtoolError(f"{path}: not a TIFF/DNG file, or a corrupt one ({reason}): give an "
-                           "intact DNG raw file (Adobe DNG Converter converts others)") from None
+        raise RawtoolError(
+            f"{path}: not a TIFF/DNG file, or a corrupt one ({reason}): give an "
+            "intact DNG raw file (Adobe DNG Converter converts others)"
+        ) from None
     finally:
         logger.removeHandler(handler)
         logger.propagate = propagate
@@ -234,8 +293,10 @@ def _raw_ifd(ifd0, path):
     for page in (ifd0, *(ifd0.pages or ())):
         if page.subfiletype == 0 and page.photometric in (CFA, LINEAR_RAW):
             return page
-    raise RawtoolError(f"{path}: no full-resolution CFA or LinearRaw image in the file: "
-                       "not a camera raw DNG; give the camera's raw file")
+    raise RawtoolError(
+        f"{path}: no full-resolution CFA or LinearRaw image in the file: "
+        "not a camera raw DNG; give the camera's raw file"
+    )
 
 
 def _file_tags(tiff, path) -> dict:
@@ -243,8 +304,11 @@ def _file_tags(tiff, path) -> dict:
     ifd0 = tiff.pages.first
     raw = _raw_ifd(ifd0, path)
     exif = ifd0.tags.valueof("ExifTag", {})
-    tags = {name: _numbers(exif[name], rational=name == "ExposureTime")
-            for name in ("ExposureTime", "ISOSpeedRatings") if name in exif}
+    tags = {
+        name: _numbers(exif[name], rational=name == "ExposureTime")
+        for name in ("ExposureTime", "ISOSpeedRatings")
+        if name in exif
+    }
     return tags | _ifd_tags(ifd0, METADATA_TAGS) | _ifd_tags(raw, LAYOUT_TAGS + METADATA_TAGS)
 
 
@@ -254,8 +318,7 @@ def _ifd_tags(page, names) -> dict:
     for name in names:
         tag = page.tags.get(name)
         if tag is not None:
-            tags[name] = (str(tag.value) if name in TEXT_TAGS
-                          else _numbers(tag.value, rational=tag.dtype in (5, 10)))
+            tags[name] = str(tag.value) if name in TEXT_TAGS else _numbers(tag.value, rational=tag.dtype in (5, 10))
     return tags
 
 
@@ -265,8 +328,7 @@ def _numbers(value, rational=False) -> np.ndarray:
     numbers = np.asarray(list(value) if isinstance(value, bytes) else value, np.float64).ravel()
     if rational:
         numerators, denominators = numbers[0::2], numbers[1::2]
-        numbers = np.divide(numerators, denominators, out=np.zeros_like(numerators),
-                            where=denominators != 0)
+        numbers = np.divide(numerators, denominators, out=np.zeros_like(numerators), where=denominators != 0)
     return numbers
 
 
@@ -275,11 +337,14 @@ def _sidecar_tags(sidecar) -> dict:
     try:
         records = json.loads(Path(sidecar).read_text())
     except (OSError, ValueError) as error:
-        raise RawtoolError(f"{sidecar}: cannot read the exiftool sidecar ({error}): "
-                           "write it with `exiftool -json RAW > SIDECAR`") from None
+        raise RawtoolError(
+            f"{sidecar}: cannot read the exiftool sidecar ({error}): write it with `exiftool -json RAW > SIDECAR`"
+        ) from None
     if not (isinstance(records, list) and len(records) == 1 and isinstance(records[0], dict)):
-        raise RawtoolError(f"{sidecar}: not an exiftool -json sidecar (a JSON list holding one "
-                           "object): write it with `exiftool -json RAW > SIDECAR`")
+        raise RawtoolError(
+            f"{sidecar}: not an exiftool -json sidecar (a JSON list holding one "
+            "object): write it with `exiftool -json RAW > SIDECAR`"
+        )
     tags = {}
     for key, value in records[0].items():
         name = key.rpartition(":")[2]  # drop a `-G` group prefix such as "EXIF:"
@@ -306,29 +371,41 @@ def _parse_metadata(tags, path, source, warnings) -> RawMetadata:
     black = _black_level(tags, path, linear, shift, warnings)
     white = _white_level(tags, path, warnings)
     if white <= black.max():
-        raise RawtoolError(f"{path}: WhiteLevel {white:g} is not above BlackLevel "
-                           f"{black.max():g}: the levels are inconsistent; fix the tags")
+        raise RawtoolError(
+            f"{path}: WhiteLevel {white:g} is not above BlackLevel "
+            f"{black.max():g}: the levels are inconsistent; fix the tags"
+        )
     matrix, matrix_source = _color_matrix(tags, path, warnings)
     exposure_time = _positive(tags, "ExposureTime", path)
     if exposure_time is None:
-        warnings.append(f"{path}: no exposure time (ExposureTime missing or 0): give it "
-                        "explicitly for exposure normalisation")
+        warnings.append(
+            f"{path}: no exposure time (ExposureTime missing or 0): give it explicitly for exposure normalisation"
+        )
     iso = _positive(tags, "ISOSpeedRatings", path)
     if iso is None:
         warnings.append(f"{path}: no ISO (ISOSpeedRatings missing or 0)")
     noise = _values(tags, "NoiseProfile", path)
     baseline = _values(tags, "BaselineExposure", path, (1,))
     return RawMetadata(
-        path=path, width=right - left, height=bottom - top, linear=linear,
+        path=path,
+        width=right - left,
+        height=bottom - top,
+        linear=linear,
         cfa_pattern=None if linear else _cfa_pattern(tags, path, shift),
-        black_level=black, white_level=white,
+        black_level=black,
+        white_level=white,
         as_shot_neutral=_as_shot_neutral(tags, path),
-        color_matrix=matrix, color_matrix_source=matrix_source,
-        exposure_time=exposure_time, iso=iso,
+        color_matrix=matrix,
+        color_matrix_source=matrix_source,
+        exposure_time=exposure_time,
+        iso=iso,
         baseline_exposure=0.0 if baseline is None else float(baseline[0]),
         noise_profile=None if noise is None else noise.tolist(),
-        camera=_camera(tags), compression=int(tags.get("Compression", [1])[0]),
-        tag_source=source, warnings=warnings)
+        camera=_camera(tags),
+        compression=int(tags.get("Compression", [1])[0]),
+        tag_source=source,
+        warnings=warnings,
+    )
 
 
 def _values(tags, name, path, counts=(), required=None) -> np.ndarray | None:
@@ -340,8 +417,7 @@ def _values(tags, name, path, counts=(), required=None) -> np.ndarray | None:
     if value is not None and (isinstance(value, str) or counts and value.size not in counts):
         shown = value if isinstance(value, str) else " ".join(f"{v:g}" for v in value)
         expected = " or ".join(map(str, counts)) if counts else "some"
-        raise RawtoolError(f"{path}: tag {name} is {shown!r}, expected {expected} number(s): "
-                           "fix or remove the tag")
+        raise RawtoolError(f"{path}: tag {name} is {shown!r}, expected {expected} number(s): fix or remove the tag")
     return value
 
 
@@ -349,8 +425,7 @@ def _as_shot_neutral(tags, path) -> np.ndarray:
     """AsShotNeutral: 3 positive values (the camera-RGB of a neutral under the shot's light)."""
     neutral = _values(tags, "AsShotNeutral", path, (3,), "the white balance")
     if (neutral <= 0).any():
-        raise RawtoolError(f"{path}: AsShotNeutral {neutral.tolist()} has a value ≤ 0: fix the "
-                           "tag")
+        raise RawtoolError(f"{path}: AsShotNeutral {neutral.tolist()} has a value ≤ 0: fix the tag")
     return neutral
 
 
@@ -363,13 +438,16 @@ def _positive(tags, name, path) -> float | None:
 def _visible_area(tags, path, linear):
     """(top, left, bottom, right) of the visible area and its (rows, cols) offset from the
     ActiveArea origin (LibRaw rounds a CFA image's origin up to even; module docstring)."""
-    height, width = (int(_values(tags, name, path, (1,), "the image size")[0])
-                     for name in ("ImageLength", "ImageWidth"))
+    height, width = (
+        int(_values(tags, name, path, (1,), "the image size")[0]) for name in ("ImageLength", "ImageWidth")
+    )
     area = _values(tags, "ActiveArea", path, (4,))
     top, left, bottom, right = (0, 0, height, width) if area is None else (int(v) for v in area)
     if not (0 <= top < bottom <= height and 0 <= left < right <= width):
-        raise RawtoolError(f"{path}: ActiveArea ({top}, {left}, {bottom}, {right}) does not fit "
-                           f"the {height}×{width} image: the file is corrupt")
+        raise RawtoolError(
+            f"{path}: ActiveArea ({top}, {left}, {bottom}, {right}) does not fit "
+            f"the {height}×{width} image: the file is corrupt"
+        )
     shift = (0, 0) if linear else (top % 2, left % 2)
     return top + shift[0], left + shift[1], bottom, right, shift
 
@@ -380,15 +458,19 @@ def _cfa_pattern(tags, path, shift) -> np.ndarray:
     dims = _values(tags, "CFARepeatPatternDim", path, (2,))
     rows, cols = (2, 2) if dims is None else (int(d) for d in dims)
     if (rows, cols) != (2, 2) or pattern.size != 4:
-        raise RawtoolError(f"{path}: unsupported CFA: a {rows}×{cols} pattern (Fujifilm X-Trans "
-                           "is 6×6); only 2×2 Bayer patterns (RGGB, BGGR, GRBG, GBRG) work")
+        raise RawtoolError(
+            f"{path}: unsupported CFA: a {rows}×{cols} pattern (Fujifilm X-Trans "
+            "is 6×6); only 2×2 Bayer patterns (RGGB, BGGR, GRBG, GBRG) work"
+        )
     planes = _values(tags, "CFAPlaneColor", path)
     planes = np.arange(3.0) if planes is None else planes
     indices = pattern.astype(int)
     colours = planes[indices] if indices.max() < planes.size else np.full(4, -1.0)
     if not set(colours) <= {0, 1, 2} or cfa_name(colours.astype(int)) not in CFA_PATTERNS:
-        raise RawtoolError(f"{path}: unsupported CFA pattern (plane colours {colours.tolist()}): "
-                           "only 2×2 Bayer patterns (RGGB, BGGR, GRBG, GBRG) work")
+        raise RawtoolError(
+            f"{path}: unsupported CFA pattern (plane colours {colours.tolist()}): "
+            "only 2×2 Bayer patterns (RGGB, BGGR, GRBG, GBRG) work"
+        )
     return np.roll(colours.reshape(2, 2).astype(np.int64), (-shift[0], -shift[1]), axis=(0, 1))
 
 
@@ -401,15 +483,16 @@ def _black_level(tags, path, linear, shift, warnings) -> np.ndarray:
     if "BlackLevelDeltaH" in tags or "BlackLevelDeltaV" in tags:
         warnings.append(f"{path}: BlackLevelDeltaH/V ignored: per-row/column black offsets remain")
     dims = _values(tags, "BlackLevelRepeatDim", path, (2,))
-    rows, cols = ((2, 2) if values.size == 4 and not linear else (1, 1)) if dims is None else (
-        int(d) for d in dims)
+    rows, cols = ((2, 2) if values.size == 4 and not linear else (1, 1)) if dims is None else (int(d) for d in dims)
     if linear and (rows, cols) == (1, 1) and values.size in (1, 3):
         return np.broadcast_to(values, (3,)).copy()
     if not linear and rows in (1, 2) and cols in (1, 2) and values.size == rows * cols:
         block = np.tile(values.reshape(rows, cols), (2 // rows, 2 // cols))
         return np.roll(block, (-shift[0], -shift[1]), axis=(0, 1))
-    raise RawtoolError(f"{path}: unsupported BlackLevel: {values.size} values repeating "
-                       f"{rows}×{cols}; expected 1 or 4 (2×2) values, or 1 or 3 for LinearRaw")
+    raise RawtoolError(
+        f"{path}: unsupported BlackLevel: {values.size} values repeating "
+        f"{rows}×{cols}; expected 1 or 4 (2×2) values, or 1 or 3 for LinearRaw"
+    )
 
 
 def _white_level(tags, path, warnings) -> float:
@@ -417,12 +500,10 @@ def _white_level(tags, path, warnings) -> float:
     values = _values(tags, "WhiteLevel", path)
     if values is None:
         white = 2.0 ** int(tags.get("BitsPerSample", [16])[0]) - 1
-        warnings.append(f"{path}: no WhiteLevel tag: assuming {white:g} (2^bits − 1, the DNG "
-                        "default)")
+        warnings.append(f"{path}: no WhiteLevel tag: assuming {white:g} (2^bits − 1, the DNG default)")
         return white
     if np.ptp(values) > 0:
-        warnings.append(f"{path}: WhiteLevel differs per sample ({values.tolist()}): using the "
-                        "smallest")
+        warnings.append(f"{path}: WhiteLevel differs per sample ({values.tolist()}): using the smallest")
     return float(values.min())
 
 
@@ -433,8 +514,7 @@ def _illuminant(tags, name, path) -> int | None:
         return None if value is None else int(value[0])
     codes = {label.lower(): code for code, (label, _) in ILLUMINANTS.items()}
     if value.lower() not in codes:
-        raise RawtoolError(f"{path}: {name} {value!r} is not an EXIF light source: use its code "
-                           "(e.g. 21 for D65)")
+        raise RawtoolError(f"{path}: {name} {value!r} is not an EXIF light source: use its code (e.g. 21 for D65)")
     return codes[value.lower()]
 
 
@@ -458,23 +538,27 @@ def _color_matrix(tags, path, warnings):
             light = _illuminant(tags, f"CalibrationIlluminant{number}", path)
             candidates[number] = matrix.reshape(3, 3), light
     if not candidates:
-        raise RawtoolError(f"{path}: missing ColorMatrix1/ColorMatrix2 tag (the XYZ→camera "
-                           f"matrix): {METADATA_FIX}")
+        raise RawtoolError(f"{path}: missing ColorMatrix1/ColorMatrix2 tag (the XYZ→camera matrix): {METADATA_FIX}")
     for number in (2, 1):
         if number in candidates and candidates[number][1] == D65:
             return candidates[number][0], f"ColorMatrix{number} ({_illuminant_note(number, D65)})"
     if len(candidates) == 1:
         [(number, (matrix, light))] = candidates.items()
-        note = ("no CalibrationIlluminant; assumed D65" if light is None
-                else f"{_illuminant_note(number, light)}; the only matrix, used for D65")
+        note = (
+            "no CalibrationIlluminant; assumed D65"
+            if light is None
+            else f"{_illuminant_note(number, light)}; the only matrix, used for D65"
+        )
         source = f"ColorMatrix{number} ({note})"
         warnings.append(f"{path}: colour matrix {source}: colours may be off")
         return matrix, source
     number = min(candidates, key=lambda n: (_mired_from_d65(candidates[n][1]), -n))
     matrix, light = candidates[number]
     if _mired_from_d65(light) == float("inf"):
-        warnings.append(f"{path}: neither CalibrationIlluminant has a known temperature: using "
-                        f"ColorMatrix{number} for D65; colours may be off")
+        warnings.append(
+            f"{path}: neither CalibrationIlluminant has a known temperature: using "
+            f"ColorMatrix{number} for D65; colours may be off"
+        )
     return matrix, f"ColorMatrix{number} ({_illuminant_note(number, light)}; closest to D65)"
 
 
@@ -492,24 +576,32 @@ def _check_pixel_data(raw, path):
     compression, offsets, counts = int(raw.compression), raw.dataoffsets, raw.databytecounts
     if compression not in DECODABLE_COMPRESSIONS:
         name = COMPRESSION_NAMES.get(compression)
-        raise RawtoolError(f"{path}: unsupported compression {compression}"
-                           f"{f' ({name})' if name else ''}: LibRaw cannot decode it; re-save "
-                           "it as an uncompressed or lossless-JPEG DNG (GoPro's gpr_tools "
-                           "decodes VC-5)")
+        raise RawtoolError(
+            f"{path}: unsupported compression {compression}"
+            f"{f' ({name})' if name else ''}: LibRaw cannot decode it; re-save "
+            "it as an uncompressed or lossless-JPEG DNG (GoPro's gpr_tools "
+            "decodes VC-5)"
+        )
     chunks = int(np.prod(raw.chunked))
     listed = sum(1 for offset, count in zip(offsets, counts) if offset and count)
     kind = "tiles" if raw.is_tiled else "strips"
     if listed == 0:
-        raise RawtoolError(f"{path}: missing pixel data: the raw image lists none of its "
-                           f"{chunks} {kind} (a metadata-only file?); use the original raw file")
+        raise RawtoolError(
+            f"{path}: missing pixel data: the raw image lists none of its "
+            f"{chunks} {kind} (a metadata-only file?); use the original raw file"
+        )
     if listed < chunks:  # LibRaw would decode the rest as 0 or as whatever memory held
-        raise RawtoolError(f"{path}: all pixels are 0: pixel data missing or stripped (the raw "
-                           f"image lists {listed} of its {chunks} {kind}); use the original raw "
-                           "file")
+        raise RawtoolError(
+            f"{path}: all pixels are 0: pixel data missing or stripped (the raw "
+            f"image lists {listed} of its {chunks} {kind}); use the original raw "
+            "file"
+        )
     end, size = max(o + c for o, c in zip(offsets, counts)), os.path.getsize(path)
     if end > size:
-        raise RawtoolError(f"{path}: file is truncated: the pixel data end at byte {end} but the "
-                           f"file has {size} bytes; copy the file again")
+        raise RawtoolError(
+            f"{path}: file is truncated: the pixel data end at byte {end} but the "
+            f"file has {size} bytes; copy the file again"
+        )
 
 
 def _tifffile_linear_pixels(raw, tags, path) -> np.ndarray:
@@ -528,8 +620,10 @@ def _libraw_pixels(path, linear) -> np.ndarray:
         with rawpy.imread(path) as raw:
             pixels = np.array(raw.raw_image_visible, dtype=np.uint16)
     except rawpy.LibRawError as error:
-        raise RawtoolError(f"{path}: LibRaw cannot decode the pixels ({_libraw_message(error)}): "
-                           "the file is corrupt or an unsupported raw variant") from None
+        raise RawtoolError(
+            f"{path}: LibRaw cannot decode the pixels ({_libraw_message(error)}): "
+            "the file is corrupt or an unsupported raw variant"
+        ) from None
     return pixels[..., :3] if linear else pixels
 
 

@@ -41,8 +41,7 @@ def _write(path: Path, pixels: np.ndarray, fmt: str, attributes: dict | None = N
 
 def write_exr(path, pixels: np.ndarray, half: bool = False, attributes: dict | None = None) -> None:
     """Write float data to EXR, zip-compressed (lossless); `attributes` stored as JSON strings."""
-    _write(path, np.asarray(pixels, dtype=np.float32), "half" if half else "float", attributes,
-           compression="zip")
+    _write(path, np.asarray(pixels, dtype=np.float32), "half" if half else "float", attributes, compression="zip")
 
 
 def read_exr(path) -> tuple[np.ndarray, dict]:
@@ -56,7 +55,7 @@ def read_exr(path) -> tuple[np.ndarray, dict]:
         attributes = {}
         for attr in spec.extra_attribs:
             if attr.name.startswith(ATTRIBUTE_PREFIX):
-                attributes[attr.name[len(ATTRIBUTE_PREFIX):]] = json.loads(attr.value)
+                attributes[attr.name[len(ATTRIBUTE_PREFIX) :]] = json.loads(attr.value)
     finally:
         inp.close()
     if pixels is None:
@@ -111,9 +110,31 @@ def write_mp4(path, frames, fps: float = 24.0, encoder: str | None = None) -> No
         encoder = found[1]
     h, w = frames[0].shape[:2]
     ph, pw = h + h % 2, w + w % 2
-    cmd = [encoder, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{pw}x{ph}",
-           "-r", f"{fps:g}", "-i", "-", "-an", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "18",
-           "-movflags", "+faststart"]
+    cmd = [
+        encoder,
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{pw}x{ph}",
+        "-r",
+        f"{fps:g}",
+        "-i",
+        "-",
+        "-an",
+        "-c:v",
+        "libx264",
+        "-pix_fmt",
+        "yuv420p",
+        "-crf",
+        "18",
+        "-movflags",
+        "+faststart",
+    ]
     with atomic_path(Path(path)) as tmp:
         data = b"".join(np.pad(f, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge").tobytes() for f in frames)
         r = subprocess.run(cmd + ["-f", "mp4", str(tmp)], input=data, capture_output=True)

@@ -52,8 +52,11 @@ def affine_align_bayer(y: np.ndarray, x: np.ndarray, fit: np.ndarray | None = No
     for py in range(2):
         for px in range(2):
             plane = (slice(py, None, 2), slice(px, None, 2))
-            out[plane] = affine_align(np.asarray(y)[plane][..., None], np.asarray(x)[plane][..., None],
-                                      None if fit is None else np.asarray(fit)[plane])[..., 0]
+            out[plane] = affine_align(
+                np.asarray(y)[plane][..., None],
+                np.asarray(x)[plane][..., None],
+                None if fit is None else np.asarray(fit)[plane],
+            )[..., 0]
     return out
 
 
@@ -71,9 +74,16 @@ def ssim(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None) -> float:
     the SSIM map's mean over `mask` (H×W bool) when given."""
     from skimage.metrics import structural_similarity  # scipy.ndimage: 0.3 s to import, for SSIM only
 
-    value, full = structural_similarity(np.asarray(x, np.float64), np.asarray(y, np.float64), data_range=1.0,
-                                        channel_axis=-1, gaussian_weights=True, sigma=1.5,
-                                        use_sample_covariance=False, full=True)
+    value, full = structural_similarity(
+        np.asarray(x, np.float64),
+        np.asarray(y, np.float64),
+        data_range=1.0,
+        channel_axis=-1,
+        gaussian_weights=True,
+        sigma=1.5,
+        use_sample_covariance=False,
+        full=True,
+    )
     if mask is None:
         return float(value)
     return float(full.mean(-1)[np.asarray(mask, bool)].mean())
@@ -129,13 +139,15 @@ def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarra
     """Affine-aligned sRGB PSNR of a render against its ground truth.
 
     Raw renders (`raw_to_rgb` given: H×W×3 camera RGB) are aligned per colour channel in the
-    raw domain (eqs. 29-30, fitted where the truth is in the display range), then both go through the postprocessing of §4.3 with the truth's
-    exposure (its p-th percentile); sRGB renders (`raw_to_rgb` None, the LDR baseline) are
-    aligned per channel in sRGB against the sRGB truth.
+    raw domain (eqs. 29-30, fitted where the truth is in the display range), then both go
+    through the postprocessing of §4.3 with the truth's exposure (its p-th percentile); sRGB
+    renders (`raw_to_rgb` None, the LDR baseline) are aligned per channel in sRGB against the
+    sRGB truth.
     """
     if raw_to_rgb is None:
         return psnr(align_srgb(pred, truth), truth)
     white = truth_white(truth, raw_to_rgb, None, p)
     fit = in_display_range(truth, raw_to_rgb, white)
-    return psnr(raw_to_display(align_raw(pred, truth, fit=fit), raw_to_rgb, white),
-                raw_to_display(truth, raw_to_rgb, white))
+    return psnr(
+        raw_to_display(align_raw(pred, truth, fit=fit), raw_to_rgb, white), raw_to_display(truth, raw_to_rgb, white)
+    )

@@ -75,7 +75,9 @@ def bilinear_weights(pattern, matrix=None) -> np.ndarray:
                 taps = np.zeros((3, 9))
                 for c in range(3):
                     offsets = [(0, 0)] if pattern[py, px] == c else _neighbours(pattern, py, px, c)
-                    inside = [(dy, dx) for dy, dx in offsets if not (outside.get((dy, None)) or outside.get((None, dx)))]
+                    inside = [
+                        (dy, dx) for dy, dx in offsets if not (outside.get((dy, None)) or outside.get((None, dx)))
+                    ]
                     for dy, dx in inside:
                         taps[c, 3 * (dy + 1) + dx + 1] = 1 / len(inside)
                 table[edge, py, px] = m @ taps
@@ -103,8 +105,20 @@ def _demosaic_native(x: np.ndarray, pattern, matrix, levels) -> np.ndarray | Non
 
     def band(y0, y1):
         scratch = np.empty(6 * ((w + 1) // 2 + 2), np.float32)
-        lib.demosaic_rows(ptr(x), kind, x.strides[0] // x.itemsize, h, w, ptr(black), ptr(scale), ptr(weights),
-                          int(y0), int(y1), ptr(out), ptr(scratch))
+        lib.demosaic_rows(
+            ptr(x),
+            kind,
+            x.strides[0] // x.itemsize,
+            h,
+            w,
+            ptr(black),
+            ptr(scale),
+            ptr(weights),
+            int(y0),
+            int(y1),
+            ptr(out),
+            ptr(scratch),
+        )
 
     kernels.in_bands(band, 0, h)
     return out

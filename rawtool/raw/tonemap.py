@@ -65,12 +65,15 @@ def _bracket(flat: np.ndarray, lo: float, hi: float):
         at_least = flat >= lo
         inside = flat[at_least & (flat <= hi)]
         below = np.count_nonzero(flat < lo)  # with `at_least`, what neither counts is NaN
-        return (below, flat.size - below - np.count_nonzero(at_least), inside) if inside.size <= flat.size // 16 else None
+        return (
+            (below, flat.size - below - np.count_nonzero(at_least), inside) if inside.size <= flat.size // 16 else None
+        )
 
     def band(a, b):
         counts, buffer = np.zeros(2, np.intp), np.empty((b - a) // 16, np.float32)
-        k = lib.bracket(kernels.pointer(flat), int(a), int(b), lo, hi, kernels.pointer(counts),
-                        kernels.pointer(buffer), buffer.size)
+        k = lib.bracket(
+            kernels.pointer(flat), int(a), int(b), lo, hi, kernels.pointer(counts), kernels.pointer(buffer), buffer.size
+        )
         return counts, (buffer[:k] if k >= 0 else None)
 
     parts = kernels.in_bands(band, 0, flat.size)
@@ -139,8 +142,11 @@ def _display_codes_native(rgb, gain: float, bits: int):
     out = np.empty(z.shape, np.uint8 if bits == 8 else np.uint16)
     table = display_table(float((1 << bits) - 1))
     ptr = kernels.pointer
-    kernels.in_bands(lambda a, b: lib.display_codes(ptr(z), int(a), int(b), gain, ptr(table), TABLE_SEGMENTS,
-                                                     ptr(out), bits // 8), 0, z.size)
+    kernels.in_bands(
+        lambda a, b: lib.display_codes(ptr(z), int(a), int(b), gain, ptr(table), TABLE_SEGMENTS, ptr(out), bits // 8),
+        0,
+        z.size,
+    )
     return out
 
 
@@ -180,9 +186,16 @@ def _display(z, curve: str, white: float | None):
     return log_curve(z, white).clamp_(0, 1)
 
 
-def tonemap(rgb, curve: str = "srgb", p: float = 97.0, exposure: float | None = None,
-            ev: float = 0.0, white: float | None = None, bits: int | None = None,
-            chunk_rows: int = 64):
+def tonemap(
+    rgb,
+    curve: str = "srgb",
+    p: float = 97.0,
+    exposure: float | None = None,
+    ev: float = 0.0,
+    white: float | None = None,
+    bits: int | None = None,
+    chunk_rows: int = 64,
+):
     """Linear RGB (step 6 output) → display image, and the exposure used.
 
     `srgb`: steps 7-9 exactly (eqs. 25-27). `reinhard` / `log`: the alternate HDR curves of

@@ -10,9 +10,19 @@ from __future__ import annotations
 
 import importlib
 
-MODULES = {"synth": "synth", "ingest": "ingest", "tonemap": "tonemap", "poses": "poses", "bounds": "bounds",
-           "train": "train", "report": "report", "render": "render", "eval": "evaluate", "defocus": "defocus",
-           "status": "status"}
+MODULES = {
+    "synth": "synth",
+    "ingest": "ingest",
+    "tonemap": "tonemap",
+    "poses": "poses",
+    "bounds": "bounds",
+    "train": "train",
+    "report": "report",
+    "render": "render",
+    "eval": "evaluate",
+    "defocus": "defocus",
+    "status": "status",
+}
 PIPELINE = ("synth", "ingest", "poses", "bounds", "train", "train_ldr", "tonemap", "render", "eval", "defocus")
 
 

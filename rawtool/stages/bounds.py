@@ -47,18 +47,32 @@ class BoundsOptions(Options):
     """Options of `rawtool bounds`."""
 
     percentiles: tuple[float, float] | None = option(
-        None, "Per-image near/far percentiles of the point depths [default: 0.1 99.9, as LLFF; 1 99 with --tighten].",
-        min=0, max=100, metavar="LOW HIGH")
-    near: float | None = option(None, "Override the scene's near bound (scene units of poses/cameras.json).",
-                                min=0, min_open=True)
+        None,
+        "Per-image near/far percentiles of the point depths [default: 0.1 99.9, as LLFF; 1 99 with --tighten].",
+        min=0,
+        max=100,
+        metavar="LOW HIGH",
+    )
+    near: float | None = option(
+        None, "Override the scene's near bound (scene units of poses/cameras.json).", min=0, min_open=True
+    )
     far: float | None = option(None, "Override the scene's far bound.", min=0, min_open=True)
-    tighten: bool = option(False, "Tighter bounds: 1st/99th percentiles and no 0.9 near margin (COLMAP's bounds "
-                           "are often too wide, supplement).")
-    max_error: float = option(2.0, "Keep points with reprojection error up to this many pixels (at the SIFT "
-                              "image size).", min=0, min_open=True)
+    tighten: bool = option(
+        False,
+        "Tighter bounds: 1st/99th percentiles and no 0.9 near margin (COLMAP's bounds are often too wide, supplement).",
+    )
+    max_error: float = option(
+        2.0,
+        "Keep points with reprojection error up to this many pixels (at the SIFT image size).",
+        min=0,
+        min_open=True,
+    )
     min_track_length: int = option(3, "Keep points seen in at least this many images.", min=1)
-    layout: str = option("auto", "Training normalisation: forward-facing (NDC) or 360° (contracted); auto "
-                         "detects it from the cameras.", choices=("auto", "forward", "360"))
+    layout: str = option(
+        "auto",
+        "Training normalisation: forward-facing (NDC) or 360° (contracted); auto detects it from the cameras.",
+        choices=("auto", "forward", "360"),
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -78,8 +92,9 @@ class BoundsOutput(Record):
     layout: str  # "forward" (NDC) | "360" (contracted)
 
 
-def image_bounds(c2w: np.ndarray, observed: dict, low: float, high: float, max_error_px: float,
-                 min_track_length: int) -> dict:
+def image_bounds(
+    c2w: np.ndarray, observed: dict, low: float, high: float, max_error_px: float, min_track_length: int
+) -> dict:
     """Near/far of one image from the points it observes (`colmap.observed_points` entry)."""
     z = camera_depths(c2w, observed["xyz"])
     front = z > 0
@@ -123,14 +138,31 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
             for name, m in zip(names, c2w):
                 per_view[name] = image_bounds(m, by_stem[name], low, high, max_error_px, cfg.min_track_length)
             w.decide("source", cams["model"], f"z-depths of the 3D points each image observes in {cams['model']}")
-            w.decide("percentiles", [low, high], f"per image near/far = the {low:g} / {high:g} percentiles of "
-                     f"its point depths, each with ≥ {MIN_TAIL} points beyond it" + (" (--tighten)" if cfg.tighten and cfg.percentiles is None else
-                                           " (LLFF's imgs2poses)" if (low, high) == DEFAULT_PERCENTILES else ""))
+            w.decide(
+                "percentiles",
+                [low, high],
+                f"per image near/far = the {low:g} / {high:g} percentiles of "
+                f"its point depths, each with ≥ {MIN_TAIL} points beyond it"
+                + (
+                    " (--tighten)"
+                    if cfg.tighten and cfg.percentiles is None
+                    else " (LLFF's imgs2poses)"
+                    if (low, high) == DEFAULT_PERCENTILES
+                    else ""
+                ),
+            )
             unfiltered = [n for n, b in per_view.items() if not b["filtered"]]
-            w.decide("point_filter", {"max_error_px": max_error_px, "min_track_length": cfg.min_track_length},
-                     f"points with reprojection error ≤ {max_error_px:.3g} px (full-size pixels; {cfg.max_error:g} px "
-                     f"at the feature size) and tracks of ≥ {cfg.min_track_length} images"
-                     + (f"; all points kept for {len(unfiltered)} image(s) with < {MIN_POINTS} passing" if unfiltered else ""))
+            w.decide(
+                "point_filter",
+                {"max_error_px": max_error_px, "min_track_length": cfg.min_track_length},
+                f"points with reprojection error ≤ {max_error_px:.3g} px (full-size pixels; {cfg.max_error:g} px "
+                f"at the feature size) and tracks of ≥ {cfg.min_track_length} images"
+                + (
+                    f"; all points kept for {len(unfiltered)} image(s) with < {MIN_POINTS} passing"
+                    if unfiltered
+                    else ""
+                ),
+            )
             for n in [n for n, b in per_view.items() if b["near"] is None]:
                 w.warn(f"{n}: observes no 3D point in front of it; the scene bounds leave it out")
         elif cams.get("shipped_bounds"):
@@ -140,40 +172,60 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
                 per_view[name] = {"points": None, "points_kept": None, "near": near, "far": far, "filtered": False}
             w.decide("source", "poses_bounds.npy", "the scene ships no 3D points: per image near/far as shipped")
         else:
-            raise RawtoolError(f"{scene.artifact('poses', 'cameras')}: no model and no shipped bounds; "
-                               "rerun `rawtool poses --force`")
+            raise RawtoolError(
+                f"{scene.artifact('poses', 'cameras')}: no model and no shipped bounds; rerun `rawtool poses --force`"
+            )
 
         valid = [b for b in per_view.values() if b["near"] is not None]
         if not valid:
             raise RawtoolError(f"{scene.root / cams['model']}: no image observes any 3D point; rerun `rawtool poses`")
         near = margin * min(b["near"] for b in valid)
         far = far_margin * max(b["far"] for b in valid)
-        w.decide("scene_bounds", [near, far],
-                 f"near = {margin:g} × the smallest image near, far = {far_margin:g} × the largest image far"
-                 + (" (--tighten: no margin)" if cfg.tighten else " (LLFF's near margin; far's as our rays stop at far)"
-                    if far_margin > 1 else ""))
+        w.decide(
+            "scene_bounds",
+            [near, far],
+            f"near = {margin:g} × the smallest image near, far = {far_margin:g} × the largest image far"
+            + (
+                " (--tighten: no margin)"
+                if cfg.tighten
+                else " (LLFF's near margin; far's as our rays stop at far)"
+                if far_margin > 1
+                else ""
+            ),
+        )
         if cfg.near is not None or cfg.far is not None:
             near = cfg.near if cfg.near is not None else near
             far = cfg.far if cfg.far is not None else far
             if far <= near:
                 raise RawtoolError(f"near {near:g} ≥ far {far:g}; pass both --near and --far")
-            w.decide("override", [near, far], "--near/--far replace the scene bounds and every image's "
-                     "poses_bounds.npy row")
+            w.decide(
+                "override", [near, far], "--near/--far replace the scene bounds and every image's poses_bounds.npy row"
+            )
             for b in per_view.values():
                 b["near"], b["far"] = near, far
 
         if cfg.layout == "auto":
             layout, angle = detect_layout(c2w)
-            why = (f"every camera looks within {angle:.1f}° of the mean viewing direction (≤ 45°): forward-facing, "
-                   "rays in NDC as the paper's captures" if layout == "forward" else
-                   f"viewing directions spread up to {angle:.1f}° from their mean (> 45°): cameras around the "
-                   "scene, 360° unbounded (contracted)")
+            why = (
+                f"every camera looks within {angle:.1f}° of the mean viewing direction (≤ 45°): forward-facing, "
+                "rays in NDC as the paper's captures"
+                if layout == "forward"
+                else f"viewing directions spread up to {angle:.1f}° from their mean (> 45°): cameras around the "
+                "scene, 360° unbounded (contracted)"
+            )
         else:
             layout, why = cfg.layout, "set by --layout"
         norm = normalisation(c2w, layout, near)
-        w.decide("normalisation", {"layout": layout, "ndc": norm["ndc"], "scale": norm["scale"]},
-                 why + ("; recentred on the average pose, scaled by 1/(0.75·near)" if layout == "forward"
-                        else "; centred on the cameras' focus point, farthest camera at radius 1"))
+        w.decide(
+            "normalisation",
+            {"layout": layout, "ndc": norm["ndc"], "scale": norm["scale"]},
+            why
+            + (
+                "; recentred on the average pose, scaled by 1/(0.75·near)"
+                if layout == "forward"
+                else "; centred on the cameras' focus point, farthest camera at radius 1"
+            ),
+        )
 
         w.figures.update({"views": len(names), "near": near, "far": far, "layout": layout})
         truth = _truth_ranges(scene)
@@ -182,12 +234,15 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
         if scene.poses_bounds.is_file() and cams["source"] != "poses_bounds.npy":
             _, shipped = colmap.read_poses_bounds(scene.poses_bounds)
             w.figures.update({"shipped_near": float(shipped[:, 0].min()), "shipped_far": float(shipped[:, 1].max())})
-        write_json_atomic(w.path("bounds"), {
-            "convention": "z-depths along each camera's viewing axis, in the units of poses/cameras.json",
-            "scene": {"near": near, "far": far},
-            "views": [{"name": n, **per_view[n]} for n in names],
-            "normalisation": norm,
-        })
+        write_json_atomic(
+            w.path("bounds"),
+            {
+                "convention": "z-depths along each camera's viewing axis, in the units of poses/cameras.json",
+                "scene": {"near": near, "far": far},
+                "views": [{"name": n, **per_view[n]} for n in names],
+                "normalisation": norm,
+            },
+        )
         _write_llff(w, cams, cameras, per_view, near, far, cfg)
         return w.commit(BoundsOutput(near, far, layout))
 
@@ -196,15 +251,29 @@ def _write_llff(w: StageWriter, cams: dict, cameras: Cameras, per_view, near, fa
     if cams["source"] == "poses_bounds.npy" and cfg.near is None and cfg.far is None:
         w.decide("poses_bounds", "left out", "the scene ships poses_bounds.npy and these bounds are its own")
         return
-    rows = np.array([[per_view[n]["near"] if per_view[n]["near"] is not None else near,
-                      per_view[n]["far"] if per_view[n]["far"] is not None else far] for n in cameras.names])
+    rows = np.array(
+        [
+            [
+                per_view[n]["near"] if per_view[n]["near"] is not None else near,
+                per_view[n]["far"] if per_view[n]["far"] is not None else far,
+            ]
+            for n in cameras.names
+        ]
+    )
     colmap.write_poses_bounds(w.path("poses_bounds"), cameras, rows)
-    w.decide("poses_bounds", "written", f"LLFF rows for {len(cameras)} views sorted by name, hwf "
-             f"{cameras.height}×{cameras.width}, focal {cameras.fx:.2f} px"
-             + ("" if cameras.fx == cameras.fy else f" (fx; fy {cameras.fy:.2f} px)")
-             + ("" if not any(cameras.distortion) else
-                f"; LLFF stores no distortion (this {cameras.model} camera has k1={cameras.distortion[0]:.3g}): "
-                "undistort the images for LLFF loaders, or use transforms.json"))
+    w.decide(
+        "poses_bounds",
+        "written",
+        f"LLFF rows for {len(cameras)} views sorted by name, hwf "
+        f"{cameras.height}×{cameras.width}, focal {cameras.fx:.2f} px"
+        + ("" if cameras.fx == cameras.fy else f" (fx; fy {cameras.fy:.2f} px)")
+        + (
+            ""
+            if not any(cameras.distortion)
+            else f"; LLFF stores no distortion (this {cameras.model} camera has k1={cameras.distortion[0]:.3g}): "
+            "undistort the images for LLFF loaders, or use transforms.json"
+        ),
+    )
 
 
 def _against_truth(per_view: dict, truth: dict, scale: float, near: float, far: float) -> dict:
@@ -219,14 +288,24 @@ def _against_truth(per_view: dict, truth: dict, scale: float, near: float, far: 
     near_err = [abs(per_view[n]["near"] * scale / truth[n][0] - 1) for n in names]
     far_err = [abs(per_view[n]["far"] * scale / truth[n][1] - 1) for n in names]
     return {
-        "true_near": true_near, "true_far": true_far,
-        "near_true_units": est_near, "far_true_units": est_far,
+        "true_near": true_near,
+        "true_far": true_far,
+        "near_true_units": est_near,
+        "far_true_units": est_far,
         "encloses_truth": bool(est_near <= true_near and est_far >= true_far),
         "width_ratio": (est_far - est_near) / (true_far - true_near),
         "views_enclosing_truth": float(np.mean(enclosed)),
-        "view_near_rel_error": float(np.mean(near_err)), "view_far_rel_error": float(np.mean(far_err)),
+        "view_near_rel_error": float(np.mean(near_err)),
+        "view_far_rel_error": float(np.mean(far_err)),
     }
 
 
-STAGE = Stage("bounds", "near/far per image and scene, scene normalisation", BoundsOptions, run,
-              inputs=manifests_input("poses"), upstream=("poses",), progress=False)
+STAGE = Stage(
+    "bounds",
+    "near/far per image and scene, scene normalisation",
+    BoundsOptions,
+    run,
+    inputs=manifests_input("poses"),
+    upstream=("poses",),
+    progress=False,
+)

@@ -41,12 +41,15 @@ class DefocusOptions(PictureOptions):
     planes: int = option(32, "MPI planes, linear in disparity between the bounds.", min=2)
     samples_per_plane: int = option(4, "Density samples per plane's slab when baking the MPI.", min=1)
     focus_plane: float | None = option(None, "Focus on this plane index (0 = farthest; fractional allowed).", min=0)
-    focus_depth: float | None = option(None, "Focus at this depth (scene units) [default: median depth of the "
-                                       "image centre].", min=0, min_open=True)
-    aperture: float = option(0.5, "Δr: blur radius in pixels per plane of distance from the focus plane (0: all "
-                             "in focus).", min=0)
-    shift: tuple[float, float] = option((0.0, 0.0), "Δd: lateral camera shift in pixels per plane index.",
-                                        metavar="DX DY")
+    focus_depth: float | None = option(
+        None, "Focus at this depth (scene units) [default: median depth of the image centre].", min=0, min_open=True
+    )
+    aperture: float = option(
+        0.5, "Δr: blur radius in pixels per plane of distance from the focus plane (0: all in focus).", min=0
+    )
+    shift: tuple[float, float] = option(
+        (0.0, 0.0), "Δd: lateral camera shift in pixels per plane index.", metavar="DX DY"
+    )
     focus_pull: int = option(0, "Also render this many frames with the focus swept from far to near (+ MP4).", min=0)
     chunk: int = option(4096, "Rays per chunk when baking (bounds the memory).", min=1)
 
@@ -67,7 +70,7 @@ def default_focus(alpha) -> float:
     weights = plane_weights(alpha)
     index = (weights * torch.arange(n, dtype=torch.float32)[:, None, None]).sum(0) / weights.sum(0).clamp_min(1e-6)
     dy, dx = max(1, int(h * CENTRE_WINDOW / 2)), max(1, int(w * CENTRE_WINDOW / 2))
-    return float(index[h // 2 - dy: h // 2 + dy, w // 2 - dx: w // 2 + dx].median())
+    return float(index[h // 2 - dy : h // 2 + dy, w // 2 - dx : w // 2 + dx].median())
 
 
 def load_cached_mpi(path, key: str):
@@ -102,16 +105,30 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
     check_device(opts.device)
     views, trained = load_trained(scene)
     if trained.mode != "raw":
-        raise RawtoolError(f"{scene.stage_dir('train')}: an LDR-baseline model has no HDR colour to defocus; "
-                           f"train RawNeRF (`rawtool train {scene.root}`)")
+        raise RawtoolError(
+            f"{scene.stage_dir('train')}: an LDR-baseline model has no HDR colour to defocus; "
+            f"train RawNeRF (`rawtool train {scene.root}`)"
+        )
     width, height = output_size(views.cameras.width, views.cameras.height, opts.size, opts.downscale)
     reference = average_pose(views.cameras.c2w)
-    cams = resize_cameras(make_cameras(reference[None], views.cameras.intrinsics[:1], views.cameras.width,
-                                       views.cameras.height), width, height)
+    cams = resize_cameras(
+        make_cameras(reference[None], views.cameras.intrinsics[:1], views.cameras.width, views.cameras.height),
+        width,
+        height,
+    )
     near, far = views.near, views.far
-    key = json.dumps({"checkpoint": sha256_file(trained.checkpoint), "planes": opts.planes,
-                      "samples_per_plane": opts.samples_per_plane, "size": [width, height],
-                      "near": near, "far": far, "pose": reference.tolist()}, sort_keys=True)
+    key = json.dumps(
+        {
+            "checkpoint": sha256_file(trained.checkpoint),
+            "planes": opts.planes,
+            "samples_per_plane": opts.samples_per_plane,
+            "size": [width, height],
+            "near": near,
+            "far": far,
+            "pose": reference.tolist(),
+        },
+        sort_keys=True,
+    )
     white = opts.exposure if opts.exposure is not None else views.display_white(trained.train[0])
     raw_to_rgb = views.raw_to_rgb
     with StageWriter(scene, "defocus", opts.config()) as wr:
@@ -129,10 +146,20 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
         else:
             model = trained.load_model(opts.device).eval()
             colour, alpha = bake_model_mpi(model, cams, 0, near, far, opts.planes, opts.samples_per_plane, opts.chunk)
-            np.savez(wr.path("mpi"), colour=colour.numpy(), alpha=alpha.numpy(), key=np.array(key),
-                     depths=plane_depths(near, far, opts.planes).numpy())
-            wr.decide("mpi", "baked", "no cached MPI" if not cached_path.is_file()
-                      else "the checkpoint or the baking options changed since the cached MPI")
+            np.savez(
+                wr.path("mpi"),
+                colour=colour.numpy(),
+                alpha=alpha.numpy(),
+                key=np.array(key),
+                depths=plane_depths(near, far, opts.planes).numpy(),
+            )
+            wr.decide(
+                "mpi",
+                "baked",
+                "no cached MPI"
+                if not cached_path.is_file()
+                else "the checkpoint or the baking options changed since the cached MPI",
+            )
             wr.timings["bake_s"] = round(time.perf_counter() - t0, 3)
         n = opts.planes
         if opts.focus_plane is not None:
@@ -144,16 +171,25 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
         else:
             i_focus, why = default_focus(alpha), "median depth of the image centre"
         if not -0.5 <= i_focus <= n - 0.5:
-            raise RawtoolError(f"focus plane {i_focus:.2f} lies outside the MPI's planes 0…{n - 1} "
-                               f"(bounds {near:.3g}…{far:.3g})")
+            raise RawtoolError(
+                f"focus plane {i_focus:.2f} lies outside the MPI's planes 0…{n - 1} (bounds {near:.3g}…{far:.3g})"
+            )
         focus_z = float(1.0 / (1.0 / far + i_focus / (n - 1) * (1.0 / near - 1.0 / far)))
         wr.decide("focus", {"plane": round(i_focus, 3), "depth": focus_z}, why)
 
         def save(image: torch.Tensor, exr, png) -> np.ndarray:
             rgb = image.numpy()
             if exr is not None:
-                write_exr(exr, rgb, attributes={"space": "camera_raw", "raw_to_rgb": raw_to_rgb.tolist(),
-                                                "focus_plane": i_focus, "aperture": opts.aperture})
+                write_exr(
+                    exr,
+                    rgb,
+                    attributes={
+                        "space": "camera_raw",
+                        "raw_to_rgb": raw_to_rgb.tolist(),
+                        "focus_plane": i_focus,
+                        "aperture": opts.aperture,
+                    },
+                )
             display, _ = tonemap(torch.from_numpy(rgb @ raw_to_rgb.T), exposure=white, ev=opts.ev, bits=8)
             write_png(png, display)
             return display
@@ -166,23 +202,53 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
             for k in progress_bar(range(opts.focus_pull), "focus pull", "frame", progress):
                 i = (n - 1) * k / max(opts.focus_pull - 1, 1)
                 name = f"frame_{k:03d}"
-                frames.append(save(defocus(colour, alpha, i, opts.aperture, opts.shift),
-                                   wr.path("pull_exr", frame=name), wr.path("pull_png", frame=name)))
+                frames.append(
+                    save(
+                        defocus(colour, alpha, i, opts.aperture, opts.shift),
+                        wr.path("pull_exr", frame=name),
+                        wr.path("pull_png", frame=name),
+                    )
+                )
         wr.timings["defocus_s"] = round(time.perf_counter() - t1, 3)
         encoder = video_encoder()
         if frames and encoder is not None:
             write_mp4(wr.path("video"), frames, opts.fps, encoder[1])
-        wr.decide("video", encoder[0] if frames and encoder else None,
-                  "no focus pull asked for" if not frames else f"MP4 through ffmpeg from {encoder[0]}" if encoder
-                  else "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only")
-        wr.decide("exposure", white, "fixed by --exposure" if opts.exposure is not None else
-                  f"97th percentile of training view {views.names[trained.train[0]]} at the reference exposure")
-        wr.figures.update({"planes": n, "width": width, "height": height, "focus_plane": round(i_focus, 3),
-                           "focus_depth": focus_z, "aperture": opts.aperture,
-                           "max_blur_radius": opts.aperture * max(i_focus, n - 1 - i_focus),
-                           "pull_frames": len(frames)})
+        wr.decide(
+            "video",
+            encoder[0] if frames and encoder else None,
+            "no focus pull asked for"
+            if not frames
+            else f"MP4 through ffmpeg from {encoder[0]}"
+            if encoder
+            else "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only",
+        )
+        wr.decide(
+            "exposure",
+            white,
+            "fixed by --exposure"
+            if opts.exposure is not None
+            else f"97th percentile of training view {views.names[trained.train[0]]} at the reference exposure",
+        )
+        wr.figures.update(
+            {
+                "planes": n,
+                "width": width,
+                "height": height,
+                "focus_plane": round(i_focus, 3),
+                "focus_depth": focus_z,
+                "aperture": opts.aperture,
+                "max_blur_radius": opts.aperture * max(i_focus, n - 1 - i_focus),
+                "pull_frames": len(frames),
+            }
+        )
         return wr.commit()
 
 
-STAGE = Stage("defocus", "synthetic defocus from a multiplane image (supplement §7)", DefocusOptions, run,
-              inputs=manifests_input("train"), upstream=("train",))
+STAGE = Stage(
+    "defocus",
+    "synthetic defocus from a multiplane image (supplement §7)",
+    DefocusOptions,
+    run,
+    inputs=manifests_input("train"),
+    upstream=("train",),
+)

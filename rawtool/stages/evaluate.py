@@ -60,15 +60,25 @@ def view_files(values, flag: str) -> dict:
 class EvalOptions(Options):
     """Options of `rawtool eval`."""
 
-    views: tuple[str, ...] = option((), "Evaluate this view (repeatable) [default: the held-out views].",
-                                    flags=("--view",))
-    truth: dict = option({}, "Clean ground truth of a view: a DNG or a camera-RGB EXR (repeatable) [default: "
-                         "synth's clean views].", metavar="VIEW=FILE", parse=lambda v: view_files(v, "--truth"))
-    mask: dict = option({}, "Foreground mask of a view (non-zero = foreground) for the masked metrics "
-                        "(repeatable).", metavar="VIEW=PNG", parse=lambda v: view_files(v, "--mask"))
+    views: tuple[str, ...] = option(
+        (), "Evaluate this view (repeatable) [default: the held-out views].", flags=("--view",)
+    )
+    truth: dict = option(
+        {},
+        "Clean ground truth of a view: a DNG or a camera-RGB EXR (repeatable) [default: synth's clean views].",
+        metavar="VIEW=FILE",
+        parse=lambda v: view_files(v, "--truth"),
+    )
+    mask: dict = option(
+        {},
+        "Foreground mask of a view (non-zero = foreground) for the masked metrics (repeatable).",
+        metavar="VIEW=PNG",
+        parse=lambda v: view_files(v, "--mask"),
+    )
     crop: int = option(16, "Border pixels left out of the metrics.", min=0)
-    percentile: float = option(97.0, "Display exposure: this percentile of the ground truth maps to white.",
-                               min=0, max=100, min_open=True)
+    percentile: float = option(
+        97.0, "Display exposure: this percentile of the ground truth maps to white.", min=0, max=100, min_open=True
+    )
     error_max: float = option(0.2, "Error map: this sRGB error is white.", min=0, min_open=True)
     chunk: int = option(8192, "Rays per chunk (bounds the memory).", min=1)
     device: str = option("cpu", "Torch device.", choices=("cpu", "cuda"))
@@ -121,8 +131,11 @@ def mean_metrics(per_view: list[dict]) -> dict | None:
             out[kind] = None
             continue
         infinite = any(e["psnr_infinite"] for e in entries)
-        out[kind] = {"psnr": None if infinite else float(np.mean([e["psnr"] for e in entries])),
-                     "psnr_infinite": infinite, "ssim": float(np.mean([e["ssim"] for e in entries]))}
+        out[kind] = {
+            "psnr": None if infinite else float(np.mean([e["psnr"] for e in entries])),
+            "psnr_infinite": infinite,
+            "ssim": float(np.mean([e["ssim"] for e in entries])),
+        }
     return out
 
 
@@ -140,8 +153,9 @@ def crop_border(x: np.ndarray | None, c: int):
     return x[c:-c, c:-c]
 
 
-def write_panel(path: Path, title: str, tiles: dict, truth: np.ndarray, scores: dict, error_max: float,
-                error_of: str | None) -> None:
+def write_panel(
+    path: Path, title: str, tiles: dict, truth: np.ndarray, scores: dict, error_max: float, error_of: str | None
+) -> None:
     """noisy input | LDR baseline | RawNeRF | ground truth | error map, with PSNR/SSIM captions."""
     import matplotlib
 
@@ -243,15 +257,22 @@ def run(scene: Scene, opts: EvalOptions | None = None, progress: bool = True) ->
     models = {k: r.load_model(opts.device).eval() for k, r in runs.items()}
     with StageWriter(scene, "eval", opts.config()) as wr:
         wr.record_inputs(STAGE.inputs(scene))
-        wr.record_inputs([Path(p) for p in list(opts.truth.values()) + list(opts.mask.values())
-                          if Path(p).resolve().is_relative_to(scene.root.resolve())])
+        wr.record_inputs(
+            [
+                Path(p)
+                for p in list(opts.truth.values()) + list(opts.mask.values())
+                if Path(p).resolve().is_relative_to(scene.root.resolve())
+            ]
+        )
         per_view, sources = {}, {}
         for name in progress_bar(names, "eval", "view", progress):
             i = views.index(name)
             truth, alpha, source = _truth_for(scene, views, name, opts)
             if truth.shape[:2] != views.noisy(i).shape[:2]:
-                raise RawtoolError(f"{source}: {truth.shape[1]}×{truth.shape[0]} truth for a "
-                                   f"{views.cameras.width}×{views.cameras.height} view {name}")
+                raise RawtoolError(
+                    f"{source}: {truth.shape[1]}×{truth.shape[0]} truth for a "
+                    f"{views.cameras.width}×{views.cameras.height} view {name}"
+                )
             mask = None
             if name in opts.mask:
                 mask = read_image(opts.mask[name])[..., 0] > 0
@@ -263,36 +284,66 @@ def run(scene: Scene, opts: EvalOptions | None = None, progress: bool = True) ->
             truth_srgb = raw_to_display(truth, raw_to_rgb, white, pattern)
             fit = in_display_range(truth, raw_to_rgb, white, pattern)
             ratio, shutter = views.exposure(i)
-            tiles = {"noisy_input": raw_to_display(align_raw(views.noisy(i), truth, pattern, fit), raw_to_rgb, white,
-                                                   pattern)}
+            tiles = {
+                "noisy_input": raw_to_display(
+                    align_raw(views.noisy(i), truth, pattern, fit), raw_to_rgb, white, pattern
+                )
+            }
             for key, model in models.items():
                 r, s = (ratio, shutter) if runs[key].mode == "raw" else (None, None)
                 pred = render_image(model, views.cameras, i, r, s, chunk=opts.chunk)["rgb"]
-                tiles[key] = (raw_to_display(align_raw(pred, truth, pattern, fit), raw_to_rgb, white, pattern)
-                              if runs[key].mode == "raw" else align_srgb(pred, truth_srgb))
+                tiles[key] = (
+                    raw_to_display(align_raw(pred, truth, pattern, fit), raw_to_rgb, white, pattern)
+                    if runs[key].mode == "raw"
+                    else align_srgb(pred, truth_srgb)
+                )
             c = opts.crop
             cropped_truth, cropped_mask = crop_border(truth_srgb, c), crop_border(mask, c)
             scores = {k: metrics(crop_border(t, c), cropped_truth, cropped_mask) for k, t in tiles.items()}
-            per_view[name] = {"truth": source, "mask": None if mask is None else
-                              ("--mask" if name in opts.mask else "truth alpha"), "exposure_white": white,
-                              "metrics": scores}
+            per_view[name] = {
+                "truth": source,
+                "mask": None if mask is None else ("--mask" if name in opts.mask else "truth alpha"),
+                "exposure_white": white,
+                "metrics": scores,
+            }
             sources[name] = source
-            error_of = "rawnerf" if "rawnerf" in tiles else next(k for k in METHODS if k in tiles and k != "noisy_input")
-            write_panel(wr.path("panel", view=name), f"{scene.root.name} / {name}  (truth: {source}, crop {c} px)",
-                        tiles, truth_srgb, scores, opts.error_max, error_of)
-        means = {k: mean_metrics([v["metrics"][k] for v in per_view.values()])
-                 for k in METHODS if all(k in v["metrics"] for v in per_view.values())}
-        write_json_atomic(wr.path("json"), {
-            "crop": opts.crop, "percentile": opts.percentile,
-            "alignment": "eqs. 29-30: raw outputs per RGGB plane (mosaic truth) or per channel (camera-RGB "
-                         "truth), then §4.3 postprocessing at the truth's exposure; LDR per sRGB plane",
-            "infinite_psnr": "psnr is null and psnr_infinite true where the aligned image equals the truth exactly",
-            "views": per_view, "mean": means})
+            error_of = (
+                "rawnerf" if "rawnerf" in tiles else next(k for k in METHODS if k in tiles and k != "noisy_input")
+            )
+            write_panel(
+                wr.path("panel", view=name),
+                f"{scene.root.name} / {name}  (truth: {source}, crop {c} px)",
+                tiles,
+                truth_srgb,
+                scores,
+                opts.error_max,
+                error_of,
+            )
+        means = {
+            k: mean_metrics([v["metrics"][k] for v in per_view.values()])
+            for k in METHODS
+            if all(k in v["metrics"] for v in per_view.values())
+        }
+        write_json_atomic(
+            wr.path("json"),
+            {
+                "crop": opts.crop,
+                "percentile": opts.percentile,
+                "alignment": "eqs. 29-30: raw outputs per RGGB plane (mosaic truth) or per channel (camera-RGB "
+                "truth), then §4.3 postprocessing at the truth's exposure; LDR per sRGB plane",
+                "infinite_psnr": "psnr is null and psnr_infinite true where the aligned image equals the truth exactly",
+                "views": per_view,
+                "mean": means,
+            },
+        )
         wr.decide("ground_truth", sorted(set(sources.values())), truth_reason(sources))
         wr.decide("ldr_baseline", "ldr_baseline" in runs, ldr_reason(scene, "ldr_baseline" in runs))
-        wr.decide("alignment_fit", "display range",
-                  "eqs. 29-30 fitted over the pixels whose truth the display exposure does not clip, so that "
-                  "a few HDR highlights do not set the gain of the whole image")
+        wr.decide(
+            "alignment_fit",
+            "display range",
+            "eqs. 29-30 fitted over the pixels whose truth the display exposure does not clip, so that "
+            "a few HDR highlights do not set the gain of the whole image",
+        )
         masked = any(v["mask"] for v in per_view.values())
         wr.decide("masked_metrics", masked, mask_reason(masked))
         for k, m in means.items():
@@ -303,5 +354,11 @@ def run(scene: Scene, opts: EvalOptions | None = None, progress: bool = True) ->
         return wr.commit(EvalOutput(sources, means))
 
 
-STAGE = Stage("eval", "affine-aligned PSNR/SSIM of held-out views, comparison panels", EvalOptions, run,
-              inputs=manifests_input("train", "train_ldr", "synth"), upstream=("train", "train_ldr"))
+STAGE = Stage(
+    "eval",
+    "affine-aligned PSNR/SSIM of held-out views, comparison panels",
+    EvalOptions,
+    run,
+    inputs=manifests_input("train", "train_ldr", "synth"),
+    upstream=("train", "train_ldr"),
+)

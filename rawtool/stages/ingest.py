@@ -19,9 +19,9 @@ import numpy as np
 
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
-from rawtool.progress import progress as progress_bar
 from rawtool.io.arrays import NpyStackWriter
 from rawtool.io.dng import read_metadata, read_pixels
+from rawtool.progress import progress as progress_bar
 from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
 from rawtool.raw.levels import normalise, saturated
@@ -48,8 +48,10 @@ def _check_consistent(metas) -> None:
     first = metas[0]
     for m in metas[1:]:
         if (m.width, m.height) != (first.width, first.height):
-            raise RawtoolError(f"{m.path}: size {m.width}×{m.height} differs from {first.path} "
-                               f"({first.width}×{first.height}); a scene needs one camera")
+            raise RawtoolError(
+                f"{m.path}: size {m.width}×{m.height} differs from {first.path} "
+                f"({first.width}×{first.height}); a scene needs one camera"
+            )
         if m.linear != first.linear or (not m.linear and not np.array_equal(m.cfa_pattern, first.cfa_pattern)):
             raise RawtoolError(f"{m.path}: CFA layout differs from {first.path}; a scene needs one camera")
 
@@ -59,8 +61,9 @@ class IngestOptions(Options):
     """Options of `rawtool ingest`."""
 
     bin2x2: bool = option(False, "Downsample 2× by 2×2 Bayer-block binning.", flags=("--bin",))
-    exposure_time: float | None = option(None, "Shutter time in seconds for frames whose EXIF has none.",
-                                         min=0, min_open=True)
+    exposure_time: float | None = option(
+        None, "Shutter time in seconds for frames whose EXIF has none.", min=0, min_open=True
+    )
 
 
 @dataclass
@@ -103,8 +106,9 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
     shape = (len(files), h, w, 3) if linear else (len(files), h, w)
     config = opts.config()
     inputs = raw_inputs(scene)
-    run_key = json.dumps({"config": config, "inputs": [[str(p), p.stat().st_size, p.stat().st_mtime_ns]
-                                                       for p in inputs]})
+    run_key = json.dumps(
+        {"config": config, "inputs": [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in inputs]}
+    )
     with StageWriter(scene, "ingest", config, resume_key=run_key) as wr:
         wr.record_inputs(inputs)
         done_path = wr.dir() / DONE
@@ -114,37 +118,48 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         for m in metas:
             for warning in m.warnings:
                 wr.warn(warning)
-        todo = list(zip(files, metas, times))[len(frames):]
-        with NpyStackWriter(wr.path("bayer"), shape, np.float32, resume=bool(frames)) as bayer, \
-                NpyStackWriter(wr.path("saturated"), shape, bool, resume=bool(frames)) as sat:
+        todo = list(zip(files, metas, times))[len(frames) :]
+        with (
+            NpyStackWriter(wr.path("bayer"), shape, np.float32, resume=bool(frames)) as bayer,
+            NpyStackWriter(wr.path("saturated"), shape, bool, resume=bool(frames)) as sat,
+        ):
             for i, (f, m, t) in enumerate(progress_bar(todo, "ingest", "frame", progress), start=len(frames)):
                 z, s = normalised_frame(f, m, bin2x2)
                 bayer.write(i, z)
                 sat.write(i, s)
-                frames.append({
-                    "index": i,
-                    "name": f.stem,
-                    "file": scene.rel(f),
-                    "exposure_time": t,
-                    "exposure_ratio": t / t_ref,
-                    "shutter_index": min(range(len(distinct)), key=lambda g: abs(distinct[g] - t)),
-                    "camera_to_rgb": camera_to_rgb_matrix(m.color_matrix).tolist(),
-                    "raw_to_rgb": raw_to_rgb_matrix(m.color_matrix, m.as_shot_neutral).tolist(),
-                    "saturated_fraction": float(s.mean()),
-                    "below_zero_fraction": float((z < 0).mean()),
-                    "mean": float(z.mean()),
-                    "metadata": m.to_json(),
-                })
+                frames.append(
+                    {
+                        "index": i,
+                        "name": f.stem,
+                        "file": scene.rel(f),
+                        "exposure_time": t,
+                        "exposure_ratio": t / t_ref,
+                        "shutter_index": min(range(len(distinct)), key=lambda g: abs(distinct[g] - t)),
+                        "camera_to_rgb": camera_to_rgb_matrix(m.color_matrix).tolist(),
+                        "raw_to_rgb": raw_to_rgb_matrix(m.color_matrix, m.as_shot_neutral).tolist(),
+                        "saturated_fraction": float(s.mean()),
+                        "below_zero_fraction": float((z < 0).mean()),
+                        "mean": float(z.mean()),
+                        "metadata": m.to_json(),
+                    }
+                )
                 write_json_atomic(done_path, frames)  # frame i is on disk: an interrupted run resumes after it
         done_path.unlink()
         write_json_atomic(wr.path("frames"), {"frames": frames})
 
         if len(distinct) == 1:
-            wr.decide("exposure_scaling", False, f"all {len(files)} frames share one shutter speed "
-                      f"({shutter_label(t_ref)}): no exposure scaling needed")
+            wr.decide(
+                "exposure_scaling",
+                False,
+                f"all {len(files)} frames share one shutter speed ({shutter_label(t_ref)}): no exposure scaling needed",
+            )
         else:
-            wr.decide("exposure_scaling", True, f"{len(distinct)} shutter speeds "
-                      f"({', '.join(map(shutter_label, distinct))}); reference {shutter_label(t_ref)} (the longest)")
+            wr.decide(
+                "exposure_scaling",
+                True,
+                f"{len(distinct)} shutter speeds "
+                f"({', '.join(map(shutter_label, distinct))}); reference {shutter_label(t_ref)} (the longest)",
+            )
         if linear:
             wr.decide("bayer_mask", False, "linear DNG (already demosaiced): no Bayer mask, no demosaic")
         else:
@@ -152,15 +167,17 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         wr.decide("binning", bin2x2, "2×2 Bayer-block binning (--bin)" if bin2x2 else "full resolution")
         sources = sorted({m.color_matrix_source for m in metas})
         wr.decide("color_matrix", sources, "the D65 colour matrix of each frame (eq. 20)")
-        wr.figures.update({
-            "frames": len(files),
-            "width": w,
-            "height": h,
-            "cfa": None if linear else cfa_name(metas[0].cfa_pattern),
-            "shutter_speeds": distinct,
-            "saturated_fraction": float(np.mean([fr["saturated_fraction"] for fr in frames])),
-            "below_zero_fraction": float(np.mean([fr["below_zero_fraction"] for fr in frames])),
-        })
+        wr.figures.update(
+            {
+                "frames": len(files),
+                "width": w,
+                "height": h,
+                "cfa": None if linear else cfa_name(metas[0].cfa_pattern),
+                "shutter_speeds": distinct,
+                "saturated_fraction": float(np.mean([fr["saturated_fraction"] for fr in frames])),
+                "below_zero_fraction": float(np.mean([fr["below_zero_fraction"] for fr in frames])),
+            }
+        )
         return wr.commit(IngestOutput(len(files), w, h, linear, len(distinct) > 1, distinct))
 
 

@@ -44,9 +44,11 @@ from rawtool.scene import Scene, StageWriter, poses_inputs, write_json_atomic
 
 MIN_IMAGES = 3
 EXHAUSTIVE_MAX_IMAGES = 100  # above this, exhaustive matching's N² pairs cost more than they give
-CONVENTION = ("c2w is camera-to-world, OpenCV/COLMAP axes (+x right, +y down, +z forward); "
-              "intrinsics in pixels of the images COLMAP read, pixel centres at (i + 0.5, j + 0.5); "
-              "distortion as COLMAP/OpenCV k1, k2 (radial), p1, p2 (tangential)")
+CONVENTION = (
+    "c2w is camera-to-world, OpenCV/COLMAP axes (+x right, +y down, +z forward); "
+    "intrinsics in pixels of the images COLMAP read, pixel centres at (i + 0.5, j + 0.5); "
+    "distortion as COLMAP/OpenCV k1, k2 (radial), p1, p2 (tangential)"
+)
 
 # Options per attempt (NOTES.md §2, low-light failures): attempt 1 is COLMAP's defaults;
 # attempt 2 relaxes the initial pair as LLFF did for forward-facing captures (4°), attempt 3
@@ -56,10 +58,18 @@ RELAXATION = (
     {},
     {"init_min_num_inliers": 30, "init_min_tri_angle": 4.0, "abs_pose_min_num_inliers": 15},
     {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10},
-    {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10,
-     "sift_peak_threshold": 0.004},
-    {"init_min_num_inliers": 15, "init_min_tri_angle": 2.0, "abs_pose_min_num_inliers": 10,
-     "sift_peak_threshold": 0.002},
+    {
+        "init_min_num_inliers": 15,
+        "init_min_tri_angle": 2.0,
+        "abs_pose_min_num_inliers": 10,
+        "sift_peak_threshold": 0.004,
+    },
+    {
+        "init_min_num_inliers": 15,
+        "init_min_tri_angle": 2.0,
+        "abs_pose_min_num_inliers": 10,
+        "sift_peak_threshold": 0.002,
+    },
 )
 
 
@@ -75,20 +85,31 @@ class PosesFailed(RawtoolError):
 class PosesOptions(Options):
     """Options of `rawtool poses`."""
 
-    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model, one camera shared by all images.",
-                               choices=colmap.CAMERA_MODELS)
-    matcher: str = option("auto", "Image pairs to match: auto = exhaustive up to 100 images, else sequential "
-                          "with loop closure.", choices=("auto", "exhaustive", "sequential"))
+    camera_model: str = option(
+        "SIMPLE_RADIAL", "COLMAP camera model, one camera shared by all images.", choices=colmap.CAMERA_MODELS
+    )
+    matcher: str = option(
+        "auto",
+        "Image pairs to match: auto = exhaustive up to 100 images, else sequential with loop closure.",
+        choices=("auto", "exhaustive", "sequential"),
+    )
     seed: int = option(0, "Random seed of attempt 1 (attempt k uses seed + k - 1).")
     attempts: int = option(5, "Mapping attempts before giving up.", min=1)
-    min_registered: float = option(1.0, "Share of the images that must register (1 = all); below it, retry.",
-                                   min=0, max=1, min_open=True)
-    max_image_size: int = option(1600, "Longest side in pixels for SIFT (keypoints are scaled back); 0 = full "
-                                 "size.", min=0)
-    options: dict = option({}, "A COLMAP option for one attempt (a number) or all (default), e.g. "
-                           "1:init_min_num_inliers=50; repeatable. Keys: init_min_num_inliers, init_min_tri_angle, "
-                           "abs_pose_min_num_inliers, sift_peak_threshold, … (see README).",
-                           flags=("--option",), metavar="[ATTEMPT:]KEY=VALUE", parse=lambda v: parse_options(v))
+    min_registered: float = option(
+        1.0, "Share of the images that must register (1 = all); below it, retry.", min=0, max=1, min_open=True
+    )
+    max_image_size: int = option(
+        1600, "Longest side in pixels for SIFT (keypoints are scaled back); 0 = full size.", min=0
+    )
+    options: dict = option(
+        {},
+        "A COLMAP option for one attempt (a number) or all (default), e.g. "
+        "1:init_min_num_inliers=50; repeatable. Keys: init_min_num_inliers, init_min_tri_angle, "
+        "abs_pose_min_num_inliers, sift_peak_threshold, … (see README).",
+        flags=("--option",),
+        metavar="[ATTEMPT:]KEY=VALUE",
+        parse=lambda v: parse_options(v),
+    )
     force: bool = option(False, "Run COLMAP even when the scene ships poses (sparse/0, poses_bounds.npy).")
 
 
@@ -110,13 +131,15 @@ def parse_options(items) -> dict:
         target, _, assignment = item.rpartition(":") if ":" in item else ("all", "", item)
         key, eq, value = assignment.partition("=")
         if not eq or key not in colmap.ATTEMPT_OPTIONS or not (target == "all" or target.isdigit()):
-            raise RawtoolError(f"--option {item!r}: expected [ATTEMPT:]KEY=VALUE with ATTEMPT a number or "
-                               f"'all' and KEY one of {', '.join(colmap.ATTEMPT_OPTIONS)}")
+            raise RawtoolError(
+                f"--option {item!r}: expected [ATTEMPT:]KEY=VALUE with ATTEMPT a number or "
+                f"'all' and KEY one of {', '.join(colmap.ATTEMPT_OPTIONS)}"
+            )
         kind = colmap.ATTEMPT_OPTIONS[key][2]
         try:
             out.setdefault(target, {})[key] = kind(value)
         except ValueError:
-            raise RawtoolError(f"--option {item!r}: {value!r} is not a valid {kind.__name__}")
+            raise RawtoolError(f"--option {item!r}: {value!r} is not a valid {kind.__name__}") from None
     return out
 
 
@@ -135,14 +158,17 @@ def _say(progress: bool, line: str) -> None:
 
 # -- inputs -------------------------------------------------------------------------------------------
 
+
 def _check_images(files: list[Path]) -> tuple[int, int]:
     """Every image decodes and all share one size (one camera); returns (width, height)."""
     sizes = {f: colmap.decoded_size(f) for f in files}
     first = files[0]
     for f, size in sizes.items():
         if size != sizes[first]:
-            raise RawtoolError(f"{f}: size {size[0]}×{size[1]} differs from {first.name} "
-                               f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size")
+            raise RawtoolError(
+                f"{f}: size {size[0]}×{size[1]} differs from {first.name} "
+                f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
+            )
     return sizes[first]
 
 
@@ -161,16 +187,15 @@ def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:
 
 # -- ground truth -----------------------------------------------------------------------------------
 
+
 def _truth(scene: Scene) -> dict | None:
     """Ground-truth cameras by view name, and the scene extent, when `synth` made the scene."""
     path = scene.artifact("synth", "cameras")
     if scene.read_manifest("synth") is None or not path.is_file():
         return None
     views = json.loads(path.read_text())["views"]
-    return {
-        "c2w": {v["name"]: np.asarray(v["camera"]["c2w"], dtype=np.float64) for v in views},
-        "extent": max(v["depth_range"][1] for v in views),
-    }
+    cameras = Cameras.from_synth_views(views)
+    return {"c2w": dict(zip(cameras.names, cameras.c2w)), "extent": max(v["depth_range"][1] for v in views)}
 
 
 def score_against_truth(poses: dict[str, np.ndarray], truth: dict) -> dict | None:
@@ -182,29 +207,30 @@ def score_against_truth(poses: dict[str, np.ndarray], truth: dict) -> dict | Non
     e = pose_errors(np.stack([poses[n] for n in names]), np.stack([truth["c2w"][n] for n in names]))
     rot, pos = e["rotation_error_deg"], e["position_error"]
     return {
-        "rotation_error_deg": float(rot.mean()), "rotation_error_max_deg": float(rot.max()),
+        "rotation_error_deg": float(rot.mean()),
+        "rotation_error_max_deg": float(rot.max()),
         "position_error_spread": float(pos.mean() / e["spread"]),
         "position_error_max_spread": float(pos.max() / e["spread"]),
         "position_error_extent": float(pos.mean() / truth["extent"]),
-        "alignment": {"scale": e["scale"], "rotation": e["rotation"], "translation": e["translation"],
-                      "spread": e["spread"], "extent": truth["extent"],
-                      "per_view": {n: {"rotation_error_deg": float(r), "position_error": float(p)}
-                                   for n, r, p in zip(names, rot, pos)}},
+        "alignment": {
+            "scale": e["scale"],
+            "rotation": e["rotation"],
+            "translation": e["translation"],
+            "spread": e["spread"],
+            "extent": truth["extent"],
+            "per_view": {
+                n: {"rotation_error_deg": float(r), "position_error": float(p)} for n, r, p in zip(names, rot, pos)
+            },
+        },
     }
 
 
 # -- outputs ----------------------------------------------------------------------------------------
 
-def _write_outputs(w: StageWriter, scene: Scene, poses: dict[str, np.ndarray], camera: dict,
-                   files: dict[str, Path], source: str, model: str | None, extra: dict) -> list[str]:
-    """`_write_cameras` of poses by view name and a cameras.json `camera` dict."""
-    names = sorted(poses)
-    cameras = Cameras.from_json({"camera": camera, "views": [{"name": n, "c2w": poses[n]} for n in names]})
-    return _write_cameras(w, scene, cameras, files, source, model, extra)
 
-
-def _write_cameras(w: StageWriter, scene: Scene, cameras: Cameras, files: dict[str, Path], source: str,
-                   model: str | None, extra: dict) -> list[str]:
+def _write_cameras(
+    w: StageWriter, scene: Scene, cameras: Cameras, files: dict[str, Path], source: str, model: str | None, extra: dict
+) -> list[str]:
     """cameras.json and transforms.json for the views of `files` that `cameras` poses, in name
     order; returns the others (unregistered)."""
     posed_names = set(cameras.names)
@@ -212,13 +238,23 @@ def _write_cameras(w: StageWriter, scene: Scene, cameras: Cameras, files: dict[s
     unregistered = sorted(n for n in files if n not in posed_names)
     posed = cameras.select(registered)
     rel = {n: _final_rel(scene, w, files[n]) for n in registered}
-    write_json_atomic(w.path("cameras"), {
-        "convention": CONVENTION, "source": source, "model": model,
-        **posed.to_json(files=rel), "unregistered": unregistered, **extra,
-    })
+    write_json_atomic(
+        w.path("cameras"),
+        {
+            "convention": CONVENTION,
+            "source": source,
+            "model": model,
+            **posed.to_json(files=rel),
+            "unregistered": unregistered,
+            **extra,
+        },
+    )
     stage_final = scene.stage_dir("poses")
-    colmap.write_transforms_json(w.path("transforms"), posed, [
-        Path(os.path.relpath(scene.root / rel[n], stage_final)).as_posix() for n in registered])
+    colmap.write_transforms_json(
+        w.path("transforms"),
+        posed,
+        [Path(os.path.relpath(scene.root / rel[n], stage_final)).as_posix() for n in registered],
+    )
     return unregistered
 
 
@@ -232,6 +268,7 @@ def _final_rel(scene: Scene, w: StageWriter, path: Path) -> str:
 
 # -- shipped poses ------------------------------------------------------------------------------------
 
+
 def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
     """Poses from the scene's own `sparse/0` (or `poses_bounds.npy`): no COLMAP run."""
     images = {p.stem: p for p in scene.image_files()}
@@ -243,43 +280,60 @@ def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
             cameras = colmap.model_cameras(rec)
             files = images or {Path(n).stem: scene.images_dir / n for n in colmap.model_poses(rec)}
             source, model = "sparse/0", scene.rel(scene.sparse_dir)
-            w.decide("colmap", "skipped", f"the scene ships a COLMAP model ({model}: {len(cameras)} images); "
-                     "pass --force to run COLMAP anyway")
+            w.decide(
+                "colmap",
+                "skipped",
+                f"the scene ships a COLMAP model ({model}: {len(cameras)} images); pass --force to run COLMAP anyway",
+            )
             w.decide("sparse_model", "left out", f"not copied: later stages read the scene's own {model}")
-            model_figures = {"points3D": int(rec.num_points3D()),
-                             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
+            model_figures = {
+                "points3D": int(rec.num_points3D()),
+                "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+            }
         else:
             llff, near_far = colmap.read_poses_bounds(scene.poses_bounds)
             names = sorted(images) or [p.stem for p in scene.raw_files()]
             if len(names) != len(llff):
                 where = scene.images_dir if images else scene.raw_dir
-                raise RawtoolError(f"{scene.poses_bounds}: {len(llff)} poses but {len(names)} images in {where}; "
-                                   "LLFF rows follow sorted image names")
+                raise RawtoolError(
+                    f"{scene.poses_bounds}: {len(llff)} poses but {len(names)} images in {where}; "
+                    "LLFF rows follow sorted image names"
+                )
             cameras = llff.renamed(names)
             if images:
                 width, height = _check_images([images[n] for n in names])
                 if abs(height / llff.height - width / llff.width) > 0.01:
-                    raise RawtoolError(f"{scene.poses_bounds}: hwf {llff.height}×{llff.width} has another "
-                                       f"aspect ratio than the images ({width}×{height})")
+                    raise RawtoolError(
+                        f"{scene.poses_bounds}: hwf {llff.height}×{llff.width} has another "
+                        f"aspect ratio than the images ({width}×{height})"
+                    )
                 cameras = cameras.scaled(width, height)
             scale = cameras.width / llff.width
             files = images or {n: scene.raw_dir / f"{n}.dng" for n in names}
             source, model = "poses_bounds.npy", None
             extra["shipped_bounds"] = {n: [float(a), float(b)] for n, (a, b) in zip(names, near_far)}
             w.decide("colmap", "skipped", "the scene ships LLFF poses_bounds.npy; pass --force to run COLMAP anyway")
-            w.decide("intrinsics", cameras.model, f"from the LLFF hwf column (focal {llff.fx:g} px at "
-                     f"{llff.width} wide" + (f", scaled ×{scale:.4g} to the {cameras.width}×{cameras.height} "
-                                                "images)" if scale != 1 else ")") + "; no distortion")
+            w.decide(
+                "intrinsics",
+                cameras.model,
+                f"from the LLFF hwf column (focal {llff.fx:g} px at "
+                f"{llff.width} wide"
+                + (f", scaled ×{scale:.4g} to the {cameras.width}×{cameras.height} images)" if scale != 1 else ")")
+                + "; no distortion",
+            )
             w.decide("sparse_model", "left out", "the scene ships no 3D points; `bounds` uses the shipped near/far")
         unregistered = _write_cameras(w, scene, cameras, files, source, model, extra)
         if unregistered:
-            w.warn(f"{len(unregistered)} image(s) not in the shipped poses ({', '.join(unregistered)}); "
-                   "excluded from training downstream")
+            w.warn(
+                f"{len(unregistered)} image(s) not in the shipped poses ({', '.join(unregistered)}); "
+                "excluded from training downstream"
+            )
         w.figures.update({"registered": len(files) - len(unregistered), "images": len(files), **model_figures})
         return w.commit(PosesOutput(source, sorted(n for n in files if n not in unregistered), unregistered))
 
 
 # -- COLMAP ----------------------------------------------------------------------------------------------
+
 
 def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) -> dict:
     """Estimate camera poses of SCENE with COLMAP (or read the poses it ships); returns the manifest."""
@@ -294,8 +348,9 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
     use_previews = not files
     if use_previews:
         if not scene.raw_files():
-            raise RawtoolError(f"{scene.images_dir}: no images (and no raw/*.dng to make previews from); "
-                               "put the camera JPEGs there")
+            raise RawtoolError(
+                f"{scene.images_dir}: no images (and no raw/*.dng to make previews from); put the camera JPEGs there"
+            )
         ingest_manifest = scene.require("ingest")
         n_images = ingest_manifest["figures"]["frames"]
     else:
@@ -306,8 +361,9 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
     if files:
         width, height = _check_images(files)
 
-    matcher = cfg.matcher if cfg.matcher != "auto" else (
-        "exhaustive" if n_images <= EXHAUSTIVE_MAX_IMAGES else "sequential")
+    matcher = (
+        cfg.matcher if cfg.matcher != "auto" else ("exhaustive" if n_images <= EXHAUSTIVE_MAX_IMAGES else "sequential")
+    )
     truth = _truth(scene)
     config = cfg.config()
 
@@ -316,8 +372,12 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
         if use_previews:
             files = _make_previews(scene, w, progress)
             width, height = _check_images(files)
-            w.decide("images", "previews", f"no images/*.jpg: COLMAP ran on {len(files)} sRGB previews of the "
-                     "ingested raw frames (§4.3 postprocessing, exposure at the 97th percentile), in poses/previews/")
+            w.decide(
+                "images",
+                "previews",
+                f"no images/*.jpg: COLMAP ran on {len(files)} sRGB previews of the "
+                "ingested raw frames (§4.3 postprocessing, exposure at the 97th percentile), in poses/previews/",
+            )
         else:
             w.decide("images", "images", f"{len(files)} camera images in {scene.rel(scene.images_dir)}/")
         if shipped:
@@ -330,16 +390,35 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
 
         longest = max(width, height)
         feature_scale = min(1.0, cfg.max_image_size / longest) if cfg.max_image_size and cfg.max_image_size > 0 else 1.0
-        w.decide("camera_model", cfg.camera_model, f"one {cfg.camera_model} camera shared by all images"
-                 + (" (COLMAP's default, one radial distortion term)" if cfg.camera_model == "SIMPLE_RADIAL" else ""))
-        w.decide("matcher", matcher, (f"chosen by --matcher" if cfg.matcher != "auto" else
-                 f"{n_images} images {'≤' if matcher == 'exhaustive' else '>'} {EXHAUSTIVE_MAX_IMAGES}: "
-                 + ("every pair matched" if matcher == "exhaustive" else
-                    "neighbours in name order + keyframe loop closure (every 10th image; no vocabulary tree offline)")))
-        w.decide("feature_size", round(longest * feature_scale),
-                 f"SIFT on images downscaled to {round(longest * feature_scale)} px (longest side of {width}×{height}); "
-                 "keypoints scaled back, intrinsics in full-size pixels" if feature_scale < 1 else
-                 f"SIFT at full size ({width}×{height})")
+        w.decide(
+            "camera_model",
+            cfg.camera_model,
+            f"one {cfg.camera_model} camera shared by all images"
+            + (" (COLMAP's default, one radial distortion term)" if cfg.camera_model == "SIMPLE_RADIAL" else ""),
+        )
+        w.decide(
+            "matcher",
+            matcher,
+            (
+                "chosen by --matcher"
+                if cfg.matcher != "auto"
+                else f"{n_images} images {'≤' if matcher == 'exhaustive' else '>'} {EXHAUSTIVE_MAX_IMAGES}: "
+                + (
+                    "every pair matched"
+                    if matcher == "exhaustive"
+                    else "neighbours in name order + keyframe loop closure (every 10th image; "
+                    "no vocabulary tree offline)"
+                )
+            ),
+        )
+        w.decide(
+            "feature_size",
+            round(longest * feature_scale),
+            f"SIFT on images downscaled to {round(longest * feature_scale)} px (longest side of {width}×{height}); "
+            "keypoints scaled back, intrinsics in full-size pixels"
+            if feature_scale < 1
+            else f"SIFT at full size ({width}×{height})",
+        )
 
         features: dict = {}
         attempts, best = [], None  # best: ((registered, -reprojection error), model, attempt number)
@@ -350,10 +429,13 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
             key = (record["registered"], -(record["mean_reprojection_error_px"] or 0.0))
             if rec is not None and (best is None or key > best[0]):
                 best = (key, rec, k + 1)
-            _say(progress, f"attempt {k + 1}/{cfg.attempts} (seed {record['seed']}, {_describe(record['options'])}): "
-                 f"{record['registered']}/{len(files)} registered"
-                 + (f", {record['mean_reprojection_error_px']:.2f} px" if rec is not None else f" ({record['failure']})")
-                 + f", {record['seconds']:.1f} s")
+            _say(
+                progress,
+                f"attempt {k + 1}/{cfg.attempts} (seed {record['seed']}, {_describe(record['options'])}): "
+                f"{record['registered']}/{len(files)} registered"
+                + (f", {record['mean_reprojection_error_px']:.2f} px" if rec is not None else f" ({record['failure']})")
+                + f", {record['seconds']:.1f} s",
+            )
             if best is not None and best[0][0] >= need:
                 break
         if best is None or best[0][0] < need:
@@ -362,41 +444,65 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
 
         colmap.write_model(best, w.path("sparse"))
         shutil.rmtree(work)
-        poses = {Path(n).stem: m for n, m in colmap.model_poses(best).items()}
-        camera = colmap.model_camera(best)
+        cameras = colmap.model_cameras(best)
         extra = {"feature_scale": feature_scale}
-        score = score_against_truth(poses, truth) if truth is not None else None
+        score = score_against_truth(dict(zip(cameras.names, cameras.c2w)), truth) if truth is not None else None
         if score:
             extra["truth_alignment"] = score["alignment"]
-        unregistered = _write_outputs(w, scene, poses, camera, by_stem, "colmap", "poses/sparse/0", extra)
+        unregistered = _write_cameras(w, scene, cameras, by_stem, "colmap", "poses/sparse/0", extra)
         if unregistered:
-            w.warn(f"{_final_rel(scene, w, image_dir)}: COLMAP could not register {len(unregistered)} of {len(files)} images "
-                   f"({', '.join(by_stem[n].name for n in unregistered)}); excluded from training downstream")
-        w.decide("attempts", attempts, f"{len(attempts)} attempt(s); kept attempt {best_attempt} "
-                 f"({best_key[0]}/{len(files)} registered, {-best_key[1]:.3f} px), "
-                 f"{need}/{len(files)} required (--min-registered {cfg.min_registered:g})")
+            w.warn(
+                f"{_final_rel(scene, w, image_dir)}: COLMAP could not register {len(unregistered)} of {len(files)} "
+                "images "
+                f"({', '.join(by_stem[n].name for n in unregistered)}); excluded from training downstream"
+            )
+        w.decide(
+            "attempts",
+            attempts,
+            f"{len(attempts)} attempt(s); kept attempt {best_attempt} "
+            f"({best_key[0]}/{len(files)} registered, {-best_key[1]:.3f} px), "
+            f"{need}/{len(files)} required (--min-registered {cfg.min_registered:g})",
+        )
         if unregistered:
-            w.decide("unregistered", unregistered, f"{len(unregistered)} image(s) COLMAP could not register: "
-                     "listed in cameras.json, left out of transforms.json and of training")
+            w.decide(
+                "unregistered",
+                unregistered,
+                f"{len(unregistered)} image(s) COLMAP could not register: "
+                "listed in cameras.json, left out of transforms.json and of training",
+            )
         w.timings.update({f"attempt_{a['attempt']}_s": a["seconds"] for a in attempts})
-        w.figures.update({
-            "registered": best_key[0], "images": len(files), "attempts": len(attempts),
-            "mean_reprojection_error_px": -best_key[1], "points3D": int(best.num_points3D()),
-            "focal_px": camera["fx"],
-        })
+        w.figures.update(
+            {
+                "registered": best_key[0],
+                "images": len(files),
+                "attempts": len(attempts),
+                "mean_reprojection_error_px": -best_key[1],
+                "points3D": int(best.num_points3D()),
+                "focal_px": cameras.fx,
+            }
+        )
         if score:
             w.figures.update({k: v for k, v in score.items() if k != "alignment"})
         elif truth is None:
             w.decide("ground_truth", None, "no synth ground truth: pose errors not measured")
-        return w.commit(PosesOutput("colmap", sorted(n for n in by_stem if n in poses), unregistered))
+        return w.commit(PosesOutput("colmap", sorted(n for n in by_stem if n in cameras.names), unregistered))
 
 
-STAGE = Stage("poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", PosesOptions, run,
-              inputs=poses_inputs)
+STAGE = Stage(
+    "poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", PosesOptions, run, inputs=poses_inputs
+)
 
 
-def _attempt(k: int, cfg: PosesConfig, image_dir: Path, names: list[str], matcher: str, work: Path,
-             features: dict, truth: dict | None):
+def _attempt(
+    k: int,
+    cfg: PosesOptions,
+    image_dir: Path,
+    names: list[str],
+    matcher: str,
+    work: Path,
+    features: dict,
+    truth: dict | None,
+):
     """One mapping attempt (0-based `k`): features and matches (reused while the SIFT options
     stay the same), then incremental mapping. Returns (the attempt's record, model or None)."""
     seed = cfg.seed + k
@@ -439,13 +545,20 @@ def _failure_message(scene: Scene, attempts: list, n: int, need: int, features: 
     counts = ", ".join(f"attempt {a['attempt']}: {a['registered']}" for a in attempts)
     where = scene.images_dir if scene.image_files() else scene.raw_dir
     if all(d["pairs"] == 0 for d in features.values()):
-        return (f"{where}: no two of the {n} images overlap (COLMAP verified no image pair in {len(attempts)} "
-                "attempt(s)); the views must show the same scene from nearby viewpoints")
+        return (
+            f"{where}: no two of the {n} images overlap (COLMAP verified no image pair in {len(attempts)} "
+            "attempt(s)); the views must show the same scene from nearby viewpoints"
+        )
     best = max(a["registered"] for a in attempts)
     if best >= MIN_IMAGES:
-        hint = (f"pass --min-registered {math.floor(100 * best / n) / 100:.2f} to keep the best model and train without the other "
-                f"{n - best} image(s), or --attempts {len(attempts) + 5} to try more seeds")
+        hint = (
+            f"pass --min-registered {math.floor(100 * best / n) / 100:.2f} to keep the best model and train "
+            "without the other "
+            f"{n - best} image(s), or --attempts {len(attempts) + 5} to try more seeds"
+        )
     else:
-        hint = ("try --option all:init_min_num_inliers=15 --option all:init_min_tri_angle=2 --attempts 10, "
-                "or sharper / brighter images (a larger --max-image-size)")
+        hint = (
+            "try --option all:init_min_num_inliers=15 --option all:init_min_tri_angle=2 --attempts 10, "
+            "or sharper / brighter images (a larger --max-image-size)"
+        )
     return f"{where}: only {best}/{n} images registered, {need} required ({counts}); {hint}"

@@ -35,10 +35,15 @@ class PictureOptions(Options):
     """The options `render` and `defocus` share: output size, display exposure, frame rate, device."""
 
     size: tuple[int, int] | None = option(None, "Output size in pixels (default: the frames').", min=1, metavar="W H")
-    downscale: float = option(1.0, "Output size = the frames' size / this factor (ignored with --size).",
-                              min=0, min_open=True)
-    exposure: float | None = option(None, "Linear value mapped to white in the PNGs [default: 97th percentile of "
-                                    "a training view].", min=0, min_open=True)
+    downscale: float = option(
+        1.0, "Output size = the frames' size / this factor (ignored with --size).", min=0, min_open=True
+    )
+    exposure: float | None = option(
+        None,
+        "Linear value mapped to white in the PNGs [default: 97th percentile of a training view].",
+        min=0,
+        min_open=True,
+    )
     ev: float = option(0.0, "Exposure compensation of the PNGs in stops.")
     fps: float = option(24.0, "Frame rate of the MP4s.", min=0, min_open=True)
     device: str = option("cpu", "Torch device.", choices=("cpu", "cuda"))
@@ -49,9 +54,12 @@ class RenderOptions(PictureOptions):
     """Options of `rawtool render` (after the shared picture options)."""
 
     paths: tuple[str, ...] | None = option(
-        None, "Frame set, repeatable: held-out views, training views, --view views, or a camera path (auto: spiral "
+        None,
+        "Frame set, repeatable: held-out views, training views, --view views, or a camera path (auto: spiral "
         "for forward-facing scenes, ellipse for 360°) [default: test and auto; views when --view names some].",
-        choices=VIEW_SETS + PATH_SETS, flags=("--path",))
+        choices=VIEW_SETS + PATH_SETS,
+        flags=("--path",),
+    )
     views: tuple[str, ...] = option((), "Render this posed view (repeatable).", flags=("--view",))
     frames: int = option(60, "Frames of each camera path.", min=1)
     half: bool = option(False, "Half-float EXRs (lossless zip either way) instead of float.")
@@ -87,7 +95,7 @@ def path_cameras(views, kind: str, frames: int, width: int, height: int):
     if kind == "auto":
         kind = "spiral" if views.layout == "forward" else "ellipse"
     c2w = views.cameras.c2w.double().numpy()
-    poses = (spiral_path(c2w, views.near, views.far, frames) if kind == "spiral" else ellipse_path(c2w, frames))
+    poses = spiral_path(c2w, views.near, views.far, frames) if kind == "spiral" else ellipse_path(c2w, frames)
     intrinsics = np.tile(views.cameras.intrinsics[0].numpy(), (len(poses), 1))
     cams = make_cameras(poses, intrinsics, views.cameras.width, views.cameras.height)
     return kind, resize_cameras(cams, width, height)
@@ -120,8 +128,13 @@ def frame_sets(views, run, opts: RenderOptions, width: int, height: int) -> list
         else:
             raise RawtoolError(f"--path {kind}: unknown; choose from {', '.join(VIEW_SETS + PATH_SETS)}")
         sel = torch.tensor(idx)
-        cams = Cameras(views.cameras.c2w[sel], views.cameras.intrinsics[sel], views.cameras.distortion[sel],
-                       views.cameras.width, views.cameras.height)
+        cams = Cameras(
+            views.cameras.c2w[sel],
+            views.cameras.intrinsics[sel],
+            views.cameras.distortion[sel],
+            views.cameras.width,
+            views.cameras.height,
+        )
         sets.append((kind, resize_cameras(cams, width, height), [views.names[i] for i in idx], False))
     return sets
 
@@ -181,14 +194,23 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
                 out = render_image(model, cams, k, chunk=opts.chunk)
                 seconds += time.perf_counter() - t0
                 rays += width * height
-                attrs = {"frame": name, "set": set_name, "c2w": cams.c2w[k].tolist(),
-                         "intrinsics": cams.intrinsics[k].tolist(), "exposure": "reference (ratio 1)"}
+                attrs = {
+                    "frame": name,
+                    "set": set_name,
+                    "c2w": cams.c2w[k].tolist(),
+                    "intrinsics": cams.intrinsics[k].tolist(),
+                    "exposure": "reference (ratio 1)",
+                }
                 path = lambda kind: wr.path(kind, set=set_name, frame=name)  # noqa: E731
                 if hdr:
                     rgb = out["rgb"]
                     linear = rgb @ raw_to_rgb.T
-                    write_exr(path("camera"), rgb, opts.half,
-                              {**attrs, "space": "camera_raw", "raw_to_rgb": raw_to_rgb.tolist()})
+                    write_exr(
+                        path("camera"),
+                        rgb,
+                        opts.half,
+                        {**attrs, "space": "camera_raw", "raw_to_rgb": raw_to_rgb.tolist()},
+                    )
                     write_exr(path("linear"), linear, opts.half, {**attrs, "space": "linear_srgb"})
                     png, _ = tonemap(torch.from_numpy(linear), exposure=white, ev=opts.ev, bits=8)
                 else:
@@ -200,17 +222,36 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
             written[set_name] = len(names)
             if is_path and encoder is not None:
                 write_mp4(wr.path("video", set=set_name), pngs, opts.fps, encoder[1])
-        wr.decide("exposure", white if hdr else None,
-                  exposure_reason(hdr, opts.exposure is not None, views.names[trained.train[0]]))
+        wr.decide(
+            "exposure",
+            white if hdr else None,
+            exposure_reason(hdr, opts.exposure is not None, views.names[trained.train[0]]),
+        )
         wr.decide("outputs", "hdr" if hdr else "ldr", outputs_reason(hdr))
         has_path = any(p for *_, p in sets)
-        wr.decide("video", encoder[0] if encoder and has_path else None,
-                  video_reason(has_path, encoder[0] if encoder else None))
+        wr.decide(
+            "video",
+            encoder[0] if encoder and has_path else None,
+            video_reason(has_path, encoder[0] if encoder else None),
+        )
         wr.timings["render_s"] = round(seconds, 3)
-        wr.figures.update({"frames": written, "width": width, "height": height,
-                           "rays_per_s": round(rays / max(seconds, 1e-9)), "exposure_white": white})
+        wr.figures.update(
+            {
+                "frames": written,
+                "width": width,
+                "height": height,
+                "rays_per_s": round(rays / max(seconds, 1e-9)),
+                "exposure_white": white,
+            }
+        )
         return wr.commit()
 
 
-STAGE = Stage("render", "HDR renders (EXR), depth, opacity, tonemapped PNG, MP4 of camera paths", RenderOptions, run,
-              inputs=manifests_input("train"), upstream=("train",))
+STAGE = Stage(
+    "render",
+    "HDR renders (EXR), depth, opacity, tonemapped PNG, MP4 of camera paths",
+    RenderOptions,
+    run,
+    inputs=manifests_input("train"),
+    upstream=("train",),
+)

@@ -37,8 +37,10 @@ def table(rows: list[dict], lines: int = 10) -> str:
     out = [f"{'step':>7} {'seconds':>8} {'loss':>10} {'train dB':>9} {'held-out dB':>12}"]
     for r in chosen:
         h = r.get("heldout_psnr", math.nan)
-        out.append(f"{r['step']:7.0f} {r['wall_s']:8.1f} {r['loss']:10.4g} {r['train_psnr']:9.2f} "
-                   f"{'' if math.isnan(h) else f'{h:.2f}':>12}")
+        out.append(
+            f"{r['step']:7.0f} {r['wall_s']:8.1f} {r['loss']:10.4g} {r['train_psnr']:9.2f} "
+            f"{'' if math.isnan(h) else f'{h:.2f}':>12}"
+        )
     return "\n".join(out)
 
 
@@ -87,5 +89,11 @@ def describe(result: dict) -> None:
     print(f"plot: {result['plot']}")
 
 
-STAGE = Stage("report", "error against run time of a training run (plot and table)", ReportOptions, run,
-              folder=None, progress=False, describe=describe)
+STAGE = Stage(
+    "report",
+    "error against run time of a training run (plot and table)",
+    ReportOptions,
+    run,
+    progress=False,
+    describe=describe,
+)

@@ -37,5 +37,11 @@ def describe(result: dict) -> None:
             print(f"{'':17}{r}")
 
 
-STAGE = Stage("status", "each stage of the scene: done / stale / missing", StatusOptions, run, folder=None,
-              progress=False, describe=describe)
+STAGE = Stage(
+    "status",
+    "each stage of the scene: done / stale / missing",
+    StatusOptions,
+    run,
+    progress=False,
+    describe=describe,
+)

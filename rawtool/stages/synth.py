@@ -19,9 +19,9 @@ from rawtool.cameras import Cameras
 from rawtool.declare import Options, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.io import colmap
-from rawtool.progress import progress as progress_bar
 from rawtool.io.dng import write_dng
 from rawtool.io.images import write_exr, write_jpeg, write_png
+from rawtool.progress import progress as progress_bar
 from rawtool.raw.cfa import mosaic, parse_cfa
 from rawtool.raw.colour import neutral_for_d65, raw_to_rgb_matrix, rgb_to_raw_matrix
 from rawtool.raw.levels import to_dn
@@ -64,8 +64,15 @@ class Preset:
 PRESETS = {
     "demo": Preset(),
     "dark": Preset(
-        views=32, shutters=(1 / 30, 1 / 120), iso=3200, brightness=0.3, emitters=3,
-        hot_pixels=20, saturated_row=True, miscalibration=(0.89, 0.93, 0.75), jpeg_blur=1.5,
+        views=32,
+        shutters=(1 / 30, 1 / 120),
+        iso=3200,
+        brightness=0.3,
+        emitters=3,
+        hot_pixels=20,
+        saturated_row=True,
+        miscalibration=(0.89, 0.93, 0.75),
+        jpeg_blur=1.5,
     ),
     "360": Preset(views=32, layout="360"),
 }
@@ -76,40 +83,61 @@ _PRESET = "the preset's"
 class SynthOptions(Options):
     """Options of `rawtool synth`: a preset, and overrides of its parameters (None: the preset's)."""
 
-    preset: str = option("demo", "demo (small, clean), dark (dark, noisy, two shutter speeds, emitters) or 360.",
-                         choices=tuple(PRESETS))
+    preset: str = option(
+        "demo", "demo (small, clean), dark (dark, noisy, two shutter speeds, emitters) or 360.", choices=tuple(PRESETS)
+    )
     views: int | None = option(None, f"Number of views [default: {_PRESET}].", min=1)
     width: int | None = option(None, f"Image width in pixels [default: {_PRESET}].", min=8)
     height: int | None = option(None, f"Image height in pixels [default: {_PRESET}].", min=8)
-    layout: str | None = option(None, f"Forward-facing or 360° cameras [default: {_PRESET}].",
-                                choices=("forward", "360"))
-    shutters: tuple[float, ...] | None = option(None, "Shutter time in seconds; repeat for a multi-exposure "
-                                                f"scene [default: {_PRESET}].", min=0, min_open=True,
-                                                flags=("--shutter",))
+    layout: str | None = option(
+        None, f"Forward-facing or 360° cameras [default: {_PRESET}].", choices=("forward", "360")
+    )
+    shutters: tuple[float, ...] | None = option(
+        None,
+        f"Shutter time in seconds; repeat for a multi-exposure scene [default: {_PRESET}].",
+        min=0,
+        min_open=True,
+        flags=("--shutter",),
+    )
     iso: float | None = option(None, f"ISO (sets shot and read noise) [default: {_PRESET}].", min=0, min_open=True)
-    brightness: float | None = option(None, "Normalised raw value of a white surface at the longest shutter "
-                                      f"[default: {_PRESET}].", min=0, min_open=True)
-    emitters: int | None = option(None, "Small emitters 100-1000× brighter than the diffuse surfaces "
-                                  f"[default: {_PRESET}].", min=0)
+    brightness: float | None = option(
+        None,
+        f"Normalised raw value of a white surface at the longest shutter [default: {_PRESET}].",
+        min=0,
+        min_open=True,
+    )
+    emitters: int | None = option(
+        None, f"Small emitters 100-1000× brighter than the diffuse surfaces [default: {_PRESET}].", min=0
+    )
     cfa: str | None = option(None, f"Bayer pattern [default: {_PRESET}].", choices=("RGGB", "BGGR", "GRBG", "GBRG"))
     hot_pixels: int | None = option(None, f"Number of stuck-at-white pixels per frame [default: {_PRESET}].", min=0)
     saturated_row: bool | None = option(None, f"Saturate the first row (as iPhone raws) [default: {_PRESET}].")
     miscalibration: tuple[float, float, float] | None = option(
-        None, f"Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75 [default: {_PRESET}].",
-        min=0, min_open=True, metavar="R G B")
-    noise: bool | None = option(None, "Shot + read noise; --no-noise: quantisation only "
-                                f"[default: {_PRESET}, on].")
-    optics_blur: float | None = option(None, "σ in pixels of the lens's Gaussian PSF (0: a perfect lens, "
-                                       f"aliased) [default: {_PRESET}, 1.0].", min=0)
+        None,
+        f"Per-channel gain of the fast shutters (§4.4), e.g. 0.89 0.93 0.75 [default: {_PRESET}].",
+        min=0,
+        min_open=True,
+        metavar="R G B",
+    )
+    noise: bool | None = option(None, f"Shot + read noise; --no-noise: quantisation only [default: {_PRESET}, on].")
+    optics_blur: float | None = option(
+        None, f"σ in pixels of the lens's Gaussian PSF (0: a perfect lens, aliased) [default: {_PRESET}, 1.0].", min=0
+    )
     seed: int | None = option(None, f"Random seed (geometry, textures, cameras, noise) [default: {_PRESET}, 0].")
-    true_poses: bool = option(False, "Also write the true cameras and depth ranges as poses_bounds.npy (the "
-                              "LLFF layout), which `rawtool poses` reads instead of running COLMAP.")
+    true_poses: bool = option(
+        False,
+        "Also write the true cameras and depth ranges as poses_bounds.npy (the "
+        "LLFF layout), which `rawtool poses` reads instead of running COLMAP.",
+    )
     force: bool = option(False, "Replace raw/ and images/ if the folder has them.")
 
     def resolve(self) -> Preset:
         """The preset with the overrides applied."""
-        overrides = {f.name: getattr(self, f.name) for f in fields(Preset)
-                     if f.name in self.__dataclass_fields__ and getattr(self, f.name) is not None}
+        overrides = {
+            f.name: getattr(self, f.name)
+            for f in fields(Preset)
+            if f.name in self.__dataclass_fields__ and getattr(self, f.name) is not None
+        }
         return replace(PRESETS[self.preset], **overrides)
 
 
@@ -161,10 +189,18 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
             saturated += int((dn >= cfg.white_level).sum())
             snr.append(float(expected.mean() / np.sqrt(shot * max(expected.mean(), 0) + read)))
             write_dng(
-                w.dir("raw") / f"{name}.dng", dn, cfa_pattern=pattern, black_level=black,
-                white_level=cfg.white_level, as_shot_neutral=neutral, color_matrix1=COLOR_MATRIX_A,
-                color_matrix2=COLOR_MATRIX_D65, exposure_time=shutter, iso=cfg.iso,
-                noise_profile=[shot, read] * 3, model="synthetic",
+                w.dir("raw") / f"{name}.dng",
+                dn,
+                cfa_pattern=pattern,
+                black_level=black,
+                white_level=cfg.white_level,
+                as_shot_neutral=neutral,
+                color_matrix1=COLOR_MATRIX_A,
+                color_matrix2=COLOR_MATRIX_D65,
+                exposure_time=shutter,
+                iso=cfg.iso,
+                noise_profile=[shot, read] * 3,
+                model="synthetic",
             )
             jpeg_rgb = linear_rgb(dn, pattern, to_rgb, (black, cfg.white_level)).numpy()
             display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur), bits=8)
@@ -175,15 +211,20 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
             preview, _ = tonemap(clean @ to_rgb.T.astype(np.float32), bits=8)
             write_png(w.path("preview", view=name), preview)
             depths.append(depth)
-            records.append({
-                "name": name, "camera": cam.to_json(), "exposure_time": shutter,
-                "exposure_scale": scale, "miscalibration": miscal.tolist(),
-                "depth_range": [float(depth.min()), float(depth.max())],
-            })
+            records.append(
+                {
+                    "name": name,
+                    "camera": cam.to_json(),
+                    "exposure_time": shutter,
+                    "exposure_scale": scale,
+                    "miscalibration": miscal.tolist(),
+                    "depth_range": [float(depth.min()), float(depth.max())],
+                }
+            )
         all_depth = np.concatenate([d.ravel() for d in depths])
         cameras_json = {
             "convention": "c2w is camera-to-world, OpenCV axes (+x right, +y down, +z forward); "
-                          "pixel centres at (i + 0.5, j + 0.5)",
+            "pixel centres at (i + 0.5, j + 0.5)",
             "layout": cfg.layout,
             "cfa": cfg.cfa,
             "color_matrix": COLOR_MATRIX_D65.tolist(),
@@ -191,22 +232,41 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
             "raw_to_rgb": to_rgb.tolist(),
             "noise_profile": [shot, read],
             "ground_truth": "linear/*.exr: clean camera RGB at each view's normalised raw scale, through "
-                            f"the optics (Gaussian PSF, σ = {cfg.optics_blur} px), before noise and before the fast-shutter miscalibration (E[raw] = mosaic(gt · miscalibration))",
+            f"the optics (Gaussian PSF, σ = {cfg.optics_blur} px), before noise and before the fast-shutter "
+            "miscalibration (E[raw] = mosaic(gt · miscalibration))",
             "views": records,
         }
         write_json_atomic(w.path("cameras"), cameras_json)
-        w.decide("exposure_levels", len(set(cfg.shutters)),
-                 f"shutters {', '.join(f'1/{1 / s:.0f} s' for s in cfg.shutters)} assigned to views in turn")
-        w.decide("miscalibration", cfg.miscalibration,
-                 "per-channel gains applied to fast-shutter views (§4.4)" if cfg.miscalibration
-                 else "none: a perfectly calibrated sensor")
-        w.decide("true_poses", opts.true_poses, "poses_bounds.npy holds the true cameras (--true-poses)"
-                 if opts.true_poses else "no shipped poses: `rawtool poses` runs COLMAP")
-        w.figures.update({
-            "views": cfg.views, "width": cfg.width, "height": cfg.height,
-            "depth_min": float(all_depth.min()), "depth_max": float(all_depth.max()),
-            "mean_snr": float(np.mean(snr)), "saturated_pixels": saturated,
-        })
+        w.decide(
+            "exposure_levels",
+            len(set(cfg.shutters)),
+            f"shutters {', '.join(f'1/{1 / s:.0f} s' for s in cfg.shutters)} assigned to views in turn",
+        )
+        w.decide(
+            "miscalibration",
+            cfg.miscalibration,
+            "per-channel gains applied to fast-shutter views (§4.4)"
+            if cfg.miscalibration
+            else "none: a perfectly calibrated sensor",
+        )
+        w.decide(
+            "true_poses",
+            opts.true_poses,
+            "poses_bounds.npy holds the true cameras (--true-poses)"
+            if opts.true_poses
+            else "no shipped poses: `rawtool poses` runs COLMAP",
+        )
+        w.figures.update(
+            {
+                "views": cfg.views,
+                "width": cfg.width,
+                "height": cfg.height,
+                "depth_min": float(all_depth.min()),
+                "depth_max": float(all_depth.max()),
+                "mean_snr": float(np.mean(snr)),
+                "saturated_pixels": saturated,
+            }
+        )
         manifest = w.commit()
     ship_true_poses(scene, records if opts.true_poses else None)
     return manifest

@@ -30,21 +30,31 @@ class TonemapOptions(Options):
     """Options of `rawtool tonemap`: the display options shared by every input kind, then where
     the outputs go."""
 
-    curve: str = option("srgb", "srgb: §4.3 steps 7-9; reinhard / log: HDR curves on the step-6 output.",
-                        choices=("srgb", "reinhard", "log"))
-    percentile: float = option(97.0, "Exposure: this percentile of the linear image maps to white (eq. 25).",
-                               min=0, max=100, min_open=True)
-    exposure: float | None = option(None, "Exposure: this linear value maps to white (overrides --percentile).",
-                                    min=0, min_open=True)
+    curve: str = option(
+        "srgb",
+        "srgb: §4.3 steps 7-9; reinhard / log: HDR curves on the step-6 output.",
+        choices=("srgb", "reinhard", "log"),
+    )
+    percentile: float = option(
+        97.0, "Exposure: this percentile of the linear image maps to white (eq. 25).", min=0, max=100, min_open=True
+    )
+    exposure: float | None = option(
+        None, "Exposure: this linear value maps to white (overrides --percentile).", min=0, min_open=True
+    )
     ev: float = option(0.0, "Exposure compensation in stops.")
-    white: float | None = option(None, "HDR curves: the exposure-normalised value mapped to white (default max).",
-                                 min=0, min_open=True)
+    white: float | None = option(
+        None, "HDR curves: the exposure-normalised value mapped to white (default max).", min=0, min_open=True
+    )
     bits: int = option(8, "PNG bit depth.", choices=(8, 16))
     output: Path | None = option(None, "Output PNG (for a DNG or EXR SOURCE).", flags=("-o", "--output"))
-    frames: tuple[str, ...] | None = option(None, "Comma-separated frame names (for a scene SOURCE; default all).",
-                                            parse=lambda v: _frame_names(v))
-    linear_out: str | None = option(None, "Also write the colour-corrected linear image (step 6) as EXR: a file "
-                                    "path for a file SOURCE; any value for a scene (EXRs beside the PNGs).")
+    frames: tuple[str, ...] | None = option(
+        None, "Comma-separated frame names (for a scene SOURCE; default all).", parse=lambda v: _frame_names(v)
+    )
+    linear_out: str | None = option(
+        None,
+        "Also write the colour-corrected linear image (step 6) as EXR: a file "
+        "path for a file SOURCE; any value for a scene (EXRs beside the PNGs).",
+    )
 
 
 def linear_from_file(path: Path) -> tuple[np.ndarray, str]:
@@ -55,10 +65,14 @@ def linear_from_file(path: Path) -> tuple[np.ndarray, str]:
     if suffix == ".exr":
         pixels, attrs = read_exr(path)
         if pixels.ndim != 3 or pixels.shape[2] < 3:
-            raise RawtoolError(f"{path}: expected an RGB EXR, got {pixels.shape[-1] if pixels.ndim == 3 else 1} channel(s)")
+            raise RawtoolError(
+                f"{path}: expected an RGB EXR, got {pixels.shape[-1] if pixels.ndim == 3 else 1} channel(s)"
+            )
         rgb = np.ascontiguousarray(pixels[..., :3])
         if attrs.get("space") == "camera_raw":
-            return linear_rgb_array(rgb, None, np.asarray(attrs["raw_to_rgb"])), "camera-RGB EXR (raw_to_rgb attribute applied)"
+            return linear_rgb_array(
+                rgb, None, np.asarray(attrs["raw_to_rgb"])
+            ), "camera-RGB EXR (raw_to_rgb attribute applied)"
         return rgb, "linear sRGB EXR"
     sidecar = path.with_suffix(".json")
     meta = read_metadata(path, sidecar if sidecar.is_file() else None)
@@ -72,7 +86,7 @@ def render_outputs(rgb: np.ndarray, opts: TonemapOptions, png: Path, exr: Path |
     try:
         pixels, white = tonemap(rgb, opts.curve, opts.percentile, opts.exposure, opts.ev, opts.white, opts.bits)
     except ValueError as e:
-        raise RawtoolError(f"{png}: {e}; pass --exposure VALUE")
+        raise RawtoolError(f"{png}: {e}; pass --exposure VALUE") from None
     write_png(png, pixels)
     if exr is not None:
         write_exr(exr, np.ascontiguousarray(rgb))
@@ -83,12 +97,18 @@ def run_file(path: Path, output: Path, opts: TonemapOptions, linear_out: Path | 
     """Tonemap one DNG or EXR file to `output` (no scene directory needed)."""
     rgb, kind = linear_from_file(Path(path))
     white = render_outputs(rgb, opts, Path(output), linear_out)
-    return {"input": str(path), "kind": kind, "output": str(output), "exposure": white,
-            "linear_out": str(linear_out) if linear_out else None}
+    return {
+        "input": str(path),
+        "kind": kind,
+        "output": str(output),
+        "exposure": white,
+        "linear_out": str(linear_out) if linear_out else None,
+    }
 
 
-def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = None,
-              linear_out: bool = False, progress: bool = True) -> dict:
+def run_scene(
+    scene: Scene, opts: TonemapOptions, frames: list[str] | None = None, linear_out: bool = False, progress: bool = True
+) -> dict:
     """Tonemap ingested frames (all, or those named) into `SCENE/tonemap/`."""
     from rawtool.progress import progress as progress_bar  # tqdm: not needed for one file
 
@@ -97,13 +117,18 @@ def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = Non
     names = frames or list(by_name)
     unknown = [n for n in names if n not in by_name]
     if unknown:
-        raise RawtoolError(f"{scene.artifact('ingest', 'frames')}: no frame named {unknown[0]!r}; "
-                           f"frames are {', '.join(list(by_name)[:5])}…")
+        raise RawtoolError(
+            f"{scene.artifact('ingest', 'frames')}: no frame named {unknown[0]!r}; "
+            f"frames are {', '.join(list(by_name)[:5])}…"
+        )
     config = {**opts.config(), "frames": names, "linear_out": linear_out}
     with StageWriter(scene, "tonemap", config) as w:
         w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
-        w.decide("kernels", kernels.describe(), "what ran the per-pixel passes (demosaic, percentile, sRGB): "
-                 "C kernels, or torch where no C compiler works")
+        w.decide(
+            "kernels",
+            kernels.describe(),
+            "what ran the per-pixel passes (demosaic, percentile, sRGB): C kernels, or torch where no C compiler works",
+        )
         exposures = {}
         for name in progress_bar(names, "tonemap", "frame", progress):
             r = by_name[name]
@@ -111,11 +136,16 @@ def run_scene(scene: Scene, opts: TonemapOptions, frames: list[str] | None = Non
             rgb = linear_rgb_array(np.array(bayer[r["index"]]), pattern, np.asarray(r["raw_to_rgb"]))
             exr = w.path("exr", view=name) if linear_out else None
             exposures[name] = render_outputs(rgb, opts, w.path("png", view=name), exr)
-        w.decide("exposure", opts.exposure if opts.exposure is not None else f"p{opts.percentile:g}",
-                 "fixed by --exposure" if opts.exposure is not None
-                 else f"each frame's {opts.percentile:g}th percentile (eq. 25)")
-        w.figures.update({"frames": len(names), "curve": opts.curve,
-                          "median_exposure": float(np.median(list(exposures.values())))})
+        w.decide(
+            "exposure",
+            opts.exposure if opts.exposure is not None else f"p{opts.percentile:g}",
+            "fixed by --exposure"
+            if opts.exposure is not None
+            else f"each frame's {opts.percentile:g}th percentile (eq. 25)",
+        )
+        w.figures.update(
+            {"frames": len(names), "curve": opts.curve, "median_exposure": float(np.median(list(exposures.values())))}
+        )
         return w.commit()
 
 
@@ -129,8 +159,13 @@ def run(source: Path, opts: TonemapOptions, progress: bool = True) -> dict:
     """Postprocess a DNG file, a linear EXR, or an ingested SCENE to PNG."""
     source = Path(source)
     if source.is_dir():
-        return run_scene(Scene(source), opts, list(opts.frames) if opts.frames else None,
-                         linear_out=bool(opts.linear_out), progress=progress)
+        return run_scene(
+            Scene(source),
+            opts,
+            list(opts.frames) if opts.frames else None,
+            linear_out=bool(opts.linear_out),
+            progress=progress,
+        )
     if opts.output is None:
         raise RawtoolError(f"{source}: a file needs an output; pass -o OUT.png")
     return run_file(source, opts.output, opts, Path(opts.linear_out) if opts.linear_out else None)
@@ -144,5 +179,13 @@ def describe(result: dict) -> None:
         print(f"{result['output']}: {result['kind']}, white at {result['exposure']:.4g}")
 
 
-STAGE = Stage("tonemap", "postprocessed sRGB previews (supplement §4.3)", TonemapOptions, run,
-              inputs=manifests_input("ingest"), upstream=("ingest",), argument="source", describe=describe)
+STAGE = Stage(
+    "tonemap",
+    "postprocessed sRGB previews (supplement §4.3)",
+    TonemapOptions,
+    run,
+    inputs=manifests_input("ingest"),
+    upstream=("ingest",),
+    argument="source",
+    describe=describe,
+)

@@ -16,8 +16,9 @@ import ast
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -43,40 +44,64 @@ def parse_settings(items) -> dict:
     return out
 
 
+def interval(default: float, between: str, flag: str):
+    """An option of training seconds between two events (> 0)."""
+    return option(default, f"Training seconds between {between}.", min=0, min_open=True, flags=(flag,))
+
+
 @dataclass
 class TrainOptions(Options):
     """Options of `rawtool train`: the training run's main settings (defaults from the nerf
     `TrainConfig`: one source) and the data split; `trainer` sets any other TrainConfig field."""
 
     steps: int = option(TrainConfig.steps, "Training steps (the schedule's length).", min=1)
-    time_budget: float = option(TrainConfig.time_budget, "Seconds of training; the schedule ends with the budget "
-                                "(0: steps only).", min=0)
+    time_budget: float = option(
+        TrainConfig.time_budget, "Seconds of training; the schedule ends with the budget (0: steps only).", min=0
+    )
     device: str = option(TrainConfig.device, "Torch device.", choices=("cpu", "cuda"))
     seed: int = option(TrainConfig.seed, "Random seed (reproducible with --time-budget 0).")
-    mode: str = option(TrainConfig.mode, "raw: RawNeRF on the raw data; ldr: the LDR-NeRF baseline on "
-                       "postprocessed sRGB images (into train_ldr/).", choices=MODES)
-    regulariser: str = option(TrainConfig.regulariser, "Weight regulariser (supplement §3.2).",
-                              choices=("weight_variance", "distortion", "none"))
-    regulariser_weight: float = option(TrainConfig.regulariser_weight,
-                                       "Its weight relative to the rendering loss.", min=0)
-    regulariser_anneal: float = option(TrainConfig.regulariser_anneal,
-                                       "Fraction of training over which the weight ramps 0 → 1 (0: constant).",
-                                       min=0, max=1)
-    epsilon: float = option(EPSILON, "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); "
-                            "1e-2 suits very dark data.", min=0, min_open=True)
+    mode: str = option(
+        TrainConfig.mode,
+        "raw: RawNeRF on the raw data; ldr: the LDR-NeRF baseline on postprocessed sRGB images (into train_ldr/).",
+        choices=MODES,
+    )
+    regulariser: str = option(
+        TrainConfig.regulariser,
+        "Weight regulariser (supplement §3.2).",
+        choices=("weight_variance", "distortion", "none"),
+    )
+    regulariser_weight: float = option(
+        TrainConfig.regulariser_weight, "Its weight relative to the rendering loss.", min=0
+    )
+    regulariser_anneal: float = option(
+        TrainConfig.regulariser_anneal,
+        "Fraction of training over which the weight ramps 0 → 1 (0: constant).",
+        min=0,
+        max=1,
+    )
+    epsilon: float = option(
+        EPSILON,
+        "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 suits very dark data.",
+        min=0,
+        min_open=True,
+    )
     power: float = option(POWER, "p of that weight (eq. 18).", min=0)
     batch_rays: int = option(TrainConfig.batch_rays, "Rays per training step.", min=1)
-    eval_every_s: float = option(TrainConfig.eval_every_s, "Training seconds between held-out evaluations.",
-                                 min=0, min_open=True, flags=("--eval-every",))
-    checkpoint_every_s: float = option(TrainConfig.checkpoint_every_s, "Training seconds between checkpoints "
-                                       "(an interrupted run resumes from the last).", min=0, min_open=True,
-                                       flags=("--checkpoint-every",))
+    eval_every_s: float = interval(TrainConfig.eval_every_s, "held-out evaluations", "--eval-every")
+    checkpoint_every_s: float = interval(
+        TrainConfig.checkpoint_every_s, "checkpoints (an interrupted run resumes from the last)", "--checkpoint-every"
+    )
     holdout_every: int = option(8, "Hold out every N-th view.", min=2)
     holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
     border: int = option(4, "Pixels left out of the loss at each image border.", min=0)
     eval_views: int = option(3, "Held-out views scored during training (the first N).", min=1)
-    trainer: dict = option({}, "Any other nerf TrainConfig field, e.g. samples_per_ray=64 (repeatable; "
-                           "Python literals).", flags=("--set",), metavar="KEY=VALUE", parse=parse_settings)
+    trainer: dict = option(
+        {},
+        "Any other nerf TrainConfig field, e.g. samples_per_ray=64 (repeatable; Python literals).",
+        flags=("--set",),
+        metavar="KEY=VALUE",
+        parse=parse_settings,
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -130,8 +155,11 @@ def signal_to_noise(frames, noise_profile) -> float | None:
 def exposure_reason(mode: str, multi_exposure: bool) -> str:
     if mode == "ldr":
         return "LDR baseline: targets already tonemapped at one exposure"
-    return ("several shutter speeds: each view rendered at its exposure ratio, per-shutter gains learned (§4.4)"
-            if multi_exposure else "one shutter speed: no exposure scaling")
+    return (
+        "several shutter speeds: each view rendered at its exposure ratio, per-shutter gains learned (§4.4)"
+        if multi_exposure
+        else "one shutter speed: no exposure scaling"
+    )
 
 
 def bayer_mask_reason(mode: str, linear: bool) -> str:
@@ -208,12 +236,15 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
         white, srgb = None, []
         for f, img in zip(frame, stack):
-            image, white = tonemap(linear_rgb(img, pattern, np.asarray(f["raw_to_rgb"])) / f["exposure_ratio"],
-                                   exposure=white)
+            image, white = tonemap(
+                linear_rgb(img, pattern, np.asarray(f["raw_to_rgb"])) / f["exposure_ratio"], exposure=white
+            )
             srgb.append(image)
         targets = torch.stack(srgb)
 
-    space = ndc_space_for(cameras, views.near, views.far) if views.layout == "forward" else contracted_space_for(cameras)
+    space = (
+        ndc_space_for(cameras, views.near, views.far) if views.layout == "forward" else contracted_space_for(cameras)
+    )
     mask = training_mask(h, w, opts.border, sat if bool(sat.any()) else None)
     sel = torch.tensor(train_idx)
     data = trainer.TrainData(
@@ -233,8 +264,13 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         scores = []
         for i, truth in truths.items():
             reference = truth if truth is not None else noisy_rgb[i]
-            pred = render_view(model, cameras, i, ratio=ratio[i] if data.ratio is not None else None,
-                               shutter=shutter[i] if data.shutter is not None else None)
+            pred = render_view(
+                model,
+                cameras,
+                i,
+                ratio=ratio[i] if data.ratio is not None else None,
+                shutter=shutter[i] if data.shutter is not None else None,
+            )
             if raw_mode:
                 scores.append(aligned_srgb_psnr(pred, reference, raw_to_rgb))
             else:
@@ -244,10 +280,22 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
 
     snr = signal_to_noise(stack[train_idx], frame[0]["metadata"].get("noise_profile"))
     noisy = [aligned_srgb_psnr(noisy_rgb[i], t, raw_to_rgb) for i, t in truths.items() if t is not None]
-    return Prepared(data, space, opts.train_config(space, w, h, snr), evaluate, names, train_idx, test_idx, snr,
-                    int(sat.sum()), linear, multi, views.layout,
-                    "clean ground truth (synth)" if has_truth else "noisy held-out frames",
-                    float(np.mean(noisy)) if noisy else None)
+    return Prepared(
+        data,
+        space,
+        opts.train_config(space, w, h, snr),
+        evaluate,
+        names,
+        train_idx,
+        test_idx,
+        snr,
+        int(sat.sum()),
+        linear,
+        multi,
+        views.layout,
+        "clean ground truth (synth)" if has_truth else "noisy held-out frames",
+        float(np.mean(noisy)) if noisy else None,
+    )
 
 
 def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
@@ -270,34 +318,47 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
         wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
         wr.decide("saturation_mask", p.saturated > 0, saturation_reason(p.saturated))
-        wr.decide("space", p.layout, "forward-facing: rays in NDC" if p.layout == "forward"
-                  else "360°: the contracted space of mip-NeRF 360")
-        wr.decide("field_resolution", {"colour": list(cfg.resolution),
-                                       "density_ratio": cfg.field_options.get("density_ratio")},
-                  field_reason(p.snr, trainer.LOW_SNR, opts.trainer))
+        wr.decide(
+            "space",
+            p.layout,
+            "forward-facing: rays in NDC" if p.layout == "forward" else "360°: the contracted space of mip-NeRF 360",
+        )
+        wr.decide(
+            "field_resolution",
+            {"colour": list(cfg.resolution), "density_ratio": cfg.field_options.get("density_ratio")},
+            field_reason(p.snr, trainer.LOW_SNR, opts.trainer),
+        )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
-        wr.decide("heldout_reference", p.against,
-                  f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {p.against}")
+        wr.decide(
+            "heldout_reference", p.against, f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {p.against}"
+        )
         resumed = wr.resumed and (wr.dir() / trainer.CHECKPOINT).is_file()
         bar = _Bar(opts.steps, "train") if progress else None
         t0 = time.perf_counter()
-        result = trainer.train(data, p.space, cfg, wr.dir(), evaluate=p.evaluate,
-                               progress=bar.update if bar else None)
+        result = trainer.train(data, p.space, cfg, wr.dir(), evaluate=p.evaluate, progress=bar.update if bar else None)
         if bar:
             bar.close()
-        wr.decide("resumed", resumed, "continued from the checkpoint of an interrupted run" if resumed
-                  else "a fresh run")
+        wr.decide(
+            "resumed", resumed, "continued from the checkpoint of an interrupted run" if resumed else "a fresh run"
+        )
         wr.timings["train_s"] = round(result.wall_s, 2)
         wr.timings["stage_s"] = round(time.perf_counter() - t0, 2)
-        wr.figures.update({
-            "steps": result.step, "train_seconds": round(result.wall_s, 1),
-            "heldout_psnr": result.heldout_psnr, "noisy_input_psnr": p.noisy_psnr,
-            "skipped_steps": result.skipped_steps, "train_views": len(p.train), "test_views": len(p.test),
-        })
+        wr.figures.update(
+            {
+                "steps": result.step,
+                "train_seconds": round(result.wall_s, 1),
+                "heldout_psnr": result.heldout_psnr,
+                "noisy_input_psnr": p.noisy_psnr,
+                "skipped_steps": result.skipped_steps,
+                "train_views": len(p.train),
+                "test_views": len(p.test),
+            }
+        )
         if result.skipped_steps:
             wr.warn(f"the NaN guard skipped {result.skipped_steps} steps")
-        return wr.commit(TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr,
-                                     p.against))
+        return wr.commit(
+            TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr, p.against)
+        )
 
 
 class _Bar:
@@ -312,8 +373,12 @@ class _Bar:
         self.bar.n = int(row["step"])
         psnr = row.get("heldout_psnr")
         # The trainer's metrics rows hold formatted strings (the CSV's cells).
-        self.bar.set_postfix(loss=f"{float(row['loss']):.3g}", train_psnr=f"{float(row['train_psnr']):.1f}",
-                             heldout=f"{float(psnr):.1f}" if psnr not in (None, "") else "-", refresh=False)
+        self.bar.set_postfix(
+            loss=f"{float(row['loss']):.3g}",
+            train_psnr=f"{float(row['train_psnr']):.1f}",
+            heldout=f"{float(psnr):.1f}" if psnr not in (None, "") else "-",
+            refresh=False,
+        )
         self.bar.refresh()
 
     def close(self) -> None:
@@ -321,7 +386,13 @@ class _Bar:
 
 
 _UPSTREAM = ("ingest", "poses", "bounds")
-STAGE = Stage("train", "RawNeRF (or the LDR baseline) trained on the scene", TrainOptions, run,
-              inputs=manifests_input(*_UPSTREAM), upstream=_UPSTREAM)
+STAGE = Stage(
+    "train",
+    "RawNeRF (or the LDR baseline) trained on the scene",
+    TrainOptions,
+    run,
+    inputs=manifests_input(*_UPSTREAM),
+    upstream=_UPSTREAM,
+)
 # The LDR baseline's folder: the same declaration, written by `rawtool train --mode ldr`.
 LDR = replace(STAGE, name="train_ldr", summary="the LDR-NeRF baseline, for comparison", command="train --mode ldr")

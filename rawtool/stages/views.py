@@ -103,20 +103,26 @@ def load_views(scene: Scene) -> PosedViews:
     by_name = {f["name"]: f for f in frames}
     names = [n for n in posed.names if n in by_name]
     if len(names) < 2:
-        raise RawtoolError(f"{path}: fewer than 2 posed views match "
-                           f"the ingested frames; rerun `rawtool poses {scene.root}`")
+        raise RawtoolError(
+            f"{path}: fewer than 2 posed views match the ingested frames; rerun `rawtool poses {scene.root}`"
+        )
     records = [by_name[n] for n in names]
     h, w = bayer.shape[1:3]
     linear = bayer.ndim == 4
     # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
     cameras = posed.select(names).scaled(w, h).to_nerf()
     return PosedViews(
-        names=names, frames=records, cameras=cameras, bayer=bayer,
+        names=names,
+        frames=records,
+        cameras=cameras,
+        bayer=bayer,
         saturated=saturated,
         pattern=None if linear else tuple(map(tuple, records[0]["metadata"]["cfa_pattern"])),
         raw_to_rgb=np.asarray(records[0]["raw_to_rgb"], dtype=np.float32),
         multi_exposure=IngestOutput.read(scene).exposure_scaling,
-        layout=limits.layout, near=limits.near, far=limits.far,
+        layout=limits.layout,
+        near=limits.near,
+        far=limits.far,
     )
 
 

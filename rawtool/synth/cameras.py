@@ -75,8 +75,7 @@ def look_at(eye, target, up=WORLD_UP, roll_deg: float = 0.0) -> np.ndarray:
     right /= np.linalg.norm(right)
     down = np.cross(forward, right)
     roll = np.deg2rad(roll_deg)
-    right, down = (np.cos(roll) * right + np.sin(roll) * down,
-                   -np.sin(roll) * right + np.cos(roll) * down)
+    right, down = (np.cos(roll) * right + np.sin(roll) * down, -np.sin(roll) * right + np.cos(roll) * down)
     c2w = np.eye(4)
     c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, down, forward, eye
     return c2w
@@ -85,8 +84,15 @@ def look_at(eye, target, up=WORLD_UP, roll_deg: float = 0.0) -> np.ndarray:
 def camera_from_fov(c2w, width: int, height: int, fov_deg: float) -> Camera:
     """A camera with horizontal field of view `fov_deg`, square pixels, centred principal point."""
     focal = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
-    return Camera(c2w=np.asarray(c2w, dtype=np.float64), fx=focal, fy=focal,
-                  cx=width / 2, cy=height / 2, width=int(width), height=int(height))
+    return Camera(
+        c2w=np.asarray(c2w, dtype=np.float64),
+        fx=focal,
+        fy=focal,
+        cx=width / 2,
+        cy=height / 2,
+        width=int(width),
+        height=int(height),
+    )
 
 
 def camera_rays(camera: Camera, offsets) -> tuple[np.ndarray, np.ndarray]:
@@ -110,8 +116,7 @@ def project(camera: Camera, points) -> tuple[np.ndarray, np.ndarray]:
     w2c = np.linalg.inv(camera.c2w)
     p_cam = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = p_cam[:, 2]
-    uv = np.stack([camera.fx * p_cam[:, 0] / z + camera.cx,
-                   camera.fy * p_cam[:, 1] / z + camera.cy], axis=-1)
+    uv = np.stack([camera.fx * p_cam[:, 0] / z + camera.cx, camera.fy * p_cam[:, 1] / z + camera.cy], axis=-1)
     return uv, z
 
 
@@ -125,8 +130,9 @@ def jittered_grid(n: int, aspect: float, rng) -> np.ndarray:
     return (cells + 0.5 + jitter) / np.array([cols, rows]) - 0.5
 
 
-def forward_facing_cameras(n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG,
-                           seed: int = 0) -> list[Camera]:
+def forward_facing_cameras(
+    n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG, seed: int = 0
+) -> list[Camera]:
     """`n` handheld-style forward-facing cameras (LLFF/RawNeRF captures): centres on a
     jittered grid in the plane through `FORWARD_EYE` facing the scene, spanning
     `FORWARD_SPREAD` (about 15 % × 11 % of the 4 m distance), each aimed at `LOOK_AT` plus a
@@ -143,8 +149,7 @@ def forward_facing_cameras(n: int, width: int, height: int, fov_deg: float = DEF
     return cameras
 
 
-def orbit_cameras(n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG,
-                  seed: int = 0) -> list[Camera]:
+def orbit_cameras(n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG, seed: int = 0) -> list[Camera]:
     """`n` cameras evenly spaced (with small jitter) on a 360° ring of radius `ORBIT_RADIUS`
     at height `ORBIT_HEIGHT` around the z axis (radius and height jittered by ±0.15 m), each
     aimed at `LOOK_AT` plus a small random offset and rolled by up to ±1°."""

@@ -34,10 +34,10 @@ def rays_near_sphere(origin, unit_dirs, centre, radius: float):
     array, or slice(None) for all of them."""
     to_centre = np.asarray(centre) - origin
     distance_sq = to_centre @ to_centre
-    if distance_sq <= radius ** 2:
+    if distance_sq <= radius**2:
         return slice(None)
     along = unit_dirs @ to_centre
-    return np.flatnonzero((along > 0) & (distance_sq - along ** 2 <= radius ** 2))
+    return np.flatnonzero((along > 0) & (distance_sq - along**2 <= radius**2))
 
 
 def first_hit(primitives, origin, dirs) -> tuple[np.ndarray, np.ndarray]:

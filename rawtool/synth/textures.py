@@ -12,7 +12,7 @@ random colours and a random stacking order, modulated by multi-octave value nois
 edges, corners (occlusion T-junctions) and blobs at every scale, which is what SIFT needs.
 """
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -22,15 +22,15 @@ ALBEDO_MAX = 0.95
 
 def disc_radii(rng, n: int, r_min: float, r_max: float) -> np.ndarray:
     """`n` radii drawn from the density ∝ r⁻³ on [r_min, r_max] (inverse-CDF sampling)."""
-    lo, hi = r_min ** -2.0, r_max ** -2.0
+    lo, hi = r_min**-2.0, r_max**-2.0
     return (lo - rng.uniform(size=n) * (lo - hi)) ** -0.5
 
 
-@lru_cache(maxsize=None)
+@cache
 def disc_offsets(radius: int) -> np.ndarray:
     """The (dy, dx) integer offsets (K×2, read-only) of the texels inside a disc of `radius`."""
-    dy, dx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
-    inside = dy ** 2 + dx ** 2 <= radius ** 2 + radius  # the +radius rounds the outline
+    dy, dx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    inside = dy**2 + dx**2 <= radius**2 + radius  # the +radius rounds the outline
     offsets = np.stack([dy[inside], dx[inside]], axis=-1)
     offsets.flags.writeable = False
     return offsets
@@ -46,11 +46,12 @@ def random_colours(rng, n: int) -> np.ndarray:
 
 def mean_disc_area(r_min: float, r_max: float) -> float:
     """The mean area π E[r²] of a disc with radius density ∝ r⁻³ on [r_min, r_max]."""
-    return np.pi * 2 * np.log(r_max / r_min) / (r_min ** -2.0 - r_max ** -2.0)
+    return np.pi * 2 * np.log(r_max / r_min) / (r_min**-2.0 - r_max**-2.0)
 
 
-def dead_leaves(rng, height: int, width: int, r_min: float = 3.0, r_max: float = 64.0,
-                coverage: float = 4.0, n_layers: int = 16) -> np.ndarray:
+def dead_leaves(
+    rng, height: int, width: int, r_min: float = 3.0, r_max: float = 64.0, coverage: float = 4.0, n_layers: int = 16
+) -> np.ndarray:
     """A periodic H×W×3 dead-leaves image: discs with radii ∝ r⁻³ on [r_min, r_max] whose
     total area is `coverage` × the image area, painted in a random order over a random
     background colour.
@@ -88,8 +89,7 @@ def periodic_upsample_matrix(n_out: int, n_in: int) -> np.ndarray:
     return matrix
 
 
-def value_noise(rng, height: int, width: int, periods=(3, 6, 12, 24),
-                amplitude: float = 0.5) -> np.ndarray:
+def value_noise(rng, height: int, width: int, periods=(3, 6, 12, 24), amplitude: float = 0.5) -> np.ndarray:
     """Periodic multi-octave value noise (H×W float32, zero mean, roughly in ±amplitude):
     per octave, uniform random values on a grid of spacing `period` texels, bilinearly
     interpolated; octaves are weighted equally."""
@@ -97,8 +97,7 @@ def value_noise(rng, height: int, width: int, periods=(3, 6, 12, 24),
     for period in periods:
         rows, cols = max(1, round(height / period)), max(1, round(width / period))
         grid = rng.uniform(-1.0, 1.0, size=(rows, cols)).astype(np.float32)
-        noise += (periodic_upsample_matrix(height, rows) @ grid
-                  @ periodic_upsample_matrix(width, cols).T)
+        noise += periodic_upsample_matrix(height, rows) @ grid @ periodic_upsample_matrix(width, cols).T
     return amplitude / len(periods) * noise
 
 

@@ -44,11 +44,17 @@ class Layout:
 
 
 LAYOUTS = {
-    "forward": Layout((-5.0, -2.0, FLOOR_Z), (5.0, 3.0, 3.0), ((2, 0), (1, 1)), 0.0125,
-                      (-2.0, -1.2, -0.8), (2.0, 2.5, 1.0)),
-    "360": Layout((-6.0, -6.0, FLOOR_Z), (6.0, 6.0, 4.0),
-                  ((0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)), 0.02,
-                  (-2.0, -2.0, -0.8), (2.0, 2.0, 1.2)),
+    "forward": Layout(
+        (-5.0, -2.0, FLOOR_Z), (5.0, 3.0, 3.0), ((2, 0), (1, 1)), 0.0125, (-2.0, -1.2, -0.8), (2.0, 2.5, 1.0)
+    ),
+    "360": Layout(
+        (-6.0, -6.0, FLOOR_Z),
+        (6.0, 6.0, 4.0),
+        ((0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)),
+        0.02,
+        (-2.0, -2.0, -0.8),
+        (2.0, 2.0, 1.2),
+    ),
 }
 
 
@@ -57,8 +63,8 @@ def ray_sphere(origin, dirs, centre, radius: float) -> np.ndarray:
     oc = np.asarray(origin) - centre
     a = np.einsum("ij,ij->i", dirs, dirs)
     b = dirs @ oc
-    c = oc @ oc - radius ** 2
-    disc = b ** 2 - a * c
+    c = oc @ oc - radius**2
+    disc = b**2 - a * c
     root = np.sqrt(np.maximum(disc, 0.0))
     near, far = (-b - root) / a, (-b + root) / a
     t = np.where(near > T_MIN, near, np.where(far > T_MIN, far, np.inf))
@@ -68,8 +74,8 @@ def ray_sphere(origin, dirs, centre, radius: float) -> np.ndarray:
 @dataclass
 class Plane:
     """An infinite two-sided plane through `origin` spanned by orthonormal `u_axis`, `v_axis`;
-    its normal (used for shading from either side) is u_axis × v_axis. The texture covers `extent` (metres along u, v) from `origin`
-    and repeats beyond it."""
+    its normal (used for shading from either side) is u_axis × v_axis. The texture covers
+    `extent` (metres along u, v) from `origin` and repeats beyond it."""
 
     origin: np.ndarray
     u_axis: np.ndarray
@@ -224,8 +230,14 @@ def room_face(rng, low, high, axis: int, side: int, texel: float) -> Plane:
     origin[axis] = high[axis] if side else low[axis]
     extent = (high[u] - low[u], high[v] - low[v])
     size = [max(8, int(round(e / texel))) for e in extent]
-    return Plane(origin=origin, u_axis=np.eye(3)[u], v_axis=np.eye(3)[v], extent=extent,
-                 texture=surface_texture(rng, size[1], size[0]), albedo=random_albedo(rng))
+    return Plane(
+        origin=origin,
+        u_axis=np.eye(3)[u],
+        v_axis=np.eye(3)[v],
+        extent=extent,
+        texture=surface_texture(rng, size[1], size[0]),
+        albedo=random_albedo(rng),
+    )
 
 
 def random_albedo(rng) -> np.ndarray:
@@ -251,16 +263,20 @@ def random_sphere(rng, xy) -> Sphere:
     floor or floating up to z = 0.5, with a random texture orientation."""
     radius = rng.uniform(0.25, 0.55)
     centre = np.array([*xy, rng.uniform(FLOOR_Z + radius, 0.5)])
-    return Sphere(centre=centre, radius=radius, rotation=random_rotation(rng), texture=None,
-                  albedo=random_albedo(rng))
+    return Sphere(centre=centre, radius=radius, rotation=random_rotation(rng), texture=None, albedo=random_albedo(rng))
 
 
 def random_box(rng, xy) -> Box:
     """An untextured box of half-sizes 0.15-0.4 × 0.15-0.4 × 0.2-0.6 m resting on the floor
     over floor point `xy`, with a random yaw."""
     half = np.array([rng.uniform(0.15, 0.4), rng.uniform(0.15, 0.4), rng.uniform(0.2, 0.6)])
-    return Box(centre=np.array([*xy, FLOOR_Z + half[2]]), rotation=yaw_rotation(rng.uniform(0, np.pi)),
-               half_size=half, texture=None, albedo=random_albedo(rng))
+    return Box(
+        centre=np.array([*xy, FLOOR_Z + half[2]]),
+        rotation=yaw_rotation(rng.uniform(0, np.pi)),
+        half_size=half,
+        texture=None,
+        albedo=random_albedo(rng),
+    )
 
 
 def is_clear(bounds, others, gap: float = 0.1) -> bool:
@@ -344,9 +360,11 @@ def random_emitters(rng, world: World, objects, n: int, gain_range, views) -> li
         if len(emitters) == n:
             break
         centre, radius = rng.uniform(layout.emitter_low, layout.emitter_high), rng.uniform(0.04, 0.08)
-        if (is_clear((centre, radius), objects + emitters)
-                and any(in_image(view, centre) for view in views)
-                and all(is_visible(world, view.c2w[:3, 3], centre, radius) for view in views)):
+        if (
+            is_clear((centre, radius), objects + emitters)
+            and any(in_image(view, centre) for view in views)
+            and all(is_visible(world, view.c2w[:3, 3], centre, radius) for view in views)
+        ):
             gain = np.exp(rng.uniform(*np.log(gain_range)))
             tint = rng.uniform(0.7, 1.0, size=3)
             radiance = tint / render.luminance(tint) * gain * world.reference_radiance
@@ -356,8 +374,7 @@ def random_emitters(rng, world: World, objects, n: int, gain_range, views) -> li
     return emitters
 
 
-def make_world(layout: str = "forward", seed: int = 0, n_emitters: int = 0,
-               emitter_gain=(100.0, 1000.0)) -> World:
+def make_world(layout: str = "forward", seed: int = 0, n_emitters: int = 0, emitter_gain=(100.0, 1000.0)) -> World:
     """A random scene of `layout` ("forward" or "360", see the module docstring), with
     `n_emitters` emissive spheres whose luminance is 100-1000× (log-uniform in
     `emitter_gain`) its typical diffuse radiance `reference_radiance`."""
@@ -365,8 +382,7 @@ def make_world(layout: str = "forward", seed: int = 0, n_emitters: int = 0,
         raise ValueError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
     rng = np.random.default_rng(seed)
     spec = LAYOUTS[layout]
-    room = [room_face(rng, spec.room_low, spec.room_high, axis, side, spec.room_texel)
-            for axis, side in spec.faces]
+    room = [room_face(rng, spec.room_low, spec.room_high, axis, side, spec.room_texel) for axis, side in spec.faces]
     objects = forward_objects(rng) if layout == "forward" else orbit_objects(rng)
     world = World(surfaces=room + objects, layout=layout)
     views = reference_cameras(layout)
