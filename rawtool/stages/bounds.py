@@ -114,6 +114,48 @@ def _truth_ranges(scene: Scene) -> dict | None:
     return {v["name"]: v["depth_range"] for v in json.loads(path.read_text())["views"]}
 
 
+def percentiles_reason(low: float, high: float, cfg: BoundsOptions) -> str:
+    why = f"per image near/far = the {low:g} / {high:g} percentiles of its point depths, each with ≥ {MIN_TAIL} points "
+    if cfg.tighten and cfg.percentiles is None:
+        return why + "beyond it (--tighten)"
+    return why + ("beyond it (LLFF's imgs2poses)" if (low, high) == DEFAULT_PERCENTILES else "beyond it")
+
+
+def point_filter_reason(max_error_px: float, cfg: BoundsOptions, unfiltered: int) -> str:
+    """`unfiltered`: images with too few passing points, which keep all theirs."""
+    why = (
+        f"points with reprojection error ≤ {max_error_px:.3g} px (full-size pixels; {cfg.max_error:g} px at the "
+        f"feature size) and tracks of ≥ {cfg.min_track_length} images"
+    )
+    return why + (f"; all points kept for {unfiltered} image(s) with < {MIN_POINTS} passing" if unfiltered else "")
+
+
+def scene_bounds_reason(margin: float, far_margin: float, tighten: bool) -> str:
+    why = f"near = {margin:g} × the smallest image near, far = {far_margin:g} × the largest image far"
+    if tighten:
+        return why + " (--tighten: no margin)"
+    return why + (" (LLFF's near margin; far's as our rays stop at far)" if far_margin > 1 else "")
+
+
+def layout_reason(layout: str, angle: float | None) -> str:
+    """`angle`: the widest viewing direction from the mean, None when `--layout` set it."""
+    if angle is None:
+        why = "set by --layout"
+    elif layout == "forward":
+        why = (
+            f"every camera looks within {angle:.1f}° of the mean viewing direction (≤ 45°): forward-facing, rays in "
+            "NDC as the paper's captures"
+        )
+    else:
+        why = (
+            f"viewing directions spread up to {angle:.1f}° from their mean (> 45°): cameras around the scene, 360° "
+            "unbounded (contracted)"
+        )
+    if layout == "forward":
+        return why + "; recentred on the average pose, scaled by 1/(0.75·near)"
+    return why + "; centred on the cameras' focus point, farthest camera at radius 1"
+
+
 def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
     """Near/far bounds per image and for SCENE, and its training normalisation; returns the manifest."""
     cfg = cfg or BoundsOptions()
@@ -138,30 +180,12 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
             for name, m in zip(names, c2w):
                 per_view[name] = image_bounds(m, by_stem[name], low, high, max_error_px, cfg.min_track_length)
             w.decide("source", cams["model"], f"z-depths of the 3D points each image observes in {cams['model']}")
-            w.decide(
-                "percentiles",
-                [low, high],
-                f"per image near/far = the {low:g} / {high:g} percentiles of "
-                f"its point depths, each with ≥ {MIN_TAIL} points beyond it"
-                + (
-                    " (--tighten)"
-                    if cfg.tighten and cfg.percentiles is None
-                    else " (LLFF's imgs2poses)"
-                    if (low, high) == DEFAULT_PERCENTILES
-                    else ""
-                ),
-            )
+            w.decide("percentiles", [low, high], percentiles_reason(low, high, cfg))
             unfiltered = [n for n, b in per_view.items() if not b["filtered"]]
             w.decide(
                 "point_filter",
                 {"max_error_px": max_error_px, "min_track_length": cfg.min_track_length},
-                f"points with reprojection error ≤ {max_error_px:.3g} px (full-size pixels; {cfg.max_error:g} px "
-                f"at the feature size) and tracks of ≥ {cfg.min_track_length} images"
-                + (
-                    f"; all points kept for {len(unfiltered)} image(s) with < {MIN_POINTS} passing"
-                    if unfiltered
-                    else ""
-                ),
+                point_filter_reason(max_error_px, cfg, len(unfiltered)),
             )
             for n in [n for n, b in per_view.items() if b["near"] is None]:
                 w.warn(f"{n}: observes no 3D point in front of it; the scene bounds leave it out")
@@ -181,18 +205,7 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
             raise RawtoolError(f"{scene.root / cams['model']}: no image observes any 3D point; rerun `rawtool poses`")
         near = margin * min(b["near"] for b in valid)
         far = far_margin * max(b["far"] for b in valid)
-        w.decide(
-            "scene_bounds",
-            [near, far],
-            f"near = {margin:g} × the smallest image near, far = {far_margin:g} × the largest image far"
-            + (
-                " (--tighten: no margin)"
-                if cfg.tighten
-                else " (LLFF's near margin; far's as our rays stop at far)"
-                if far_margin > 1
-                else ""
-            ),
-        )
+        w.decide("scene_bounds", [near, far], scene_bounds_reason(margin, far_margin, cfg.tighten))
         if cfg.near is not None or cfg.far is not None:
             near = cfg.near if cfg.near is not None else near
             far = cfg.far if cfg.far is not None else far
@@ -204,27 +217,12 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
             for b in per_view.values():
                 b["near"], b["far"] = near, far
 
-        if cfg.layout == "auto":
-            layout, angle = detect_layout(c2w)
-            why = (
-                f"every camera looks within {angle:.1f}° of the mean viewing direction (≤ 45°): forward-facing, "
-                "rays in NDC as the paper's captures"
-                if layout == "forward"
-                else f"viewing directions spread up to {angle:.1f}° from their mean (> 45°): cameras around the "
-                "scene, 360° unbounded (contracted)"
-            )
-        else:
-            layout, why = cfg.layout, "set by --layout"
+        layout, angle = detect_layout(c2w) if cfg.layout == "auto" else (cfg.layout, None)
         norm = normalisation(c2w, layout, near)
         w.decide(
             "normalisation",
             {"layout": layout, "ndc": norm["ndc"], "scale": norm["scale"]},
-            why
-            + (
-                "; recentred on the average pose, scaled by 1/(0.75·near)"
-                if layout == "forward"
-                else "; centred on the cameras' focus point, farthest camera at radius 1"
-            ),
+            layout_reason(layout, angle),
         )
 
         w.figures.update({"views": len(names), "near": near, "far": far, "layout": layout})

@@ -28,7 +28,7 @@ import numpy as np
 from rawtool.declare import Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, StageWriter, manifests_input, sha256_file
-from rawtool.stages.render import PictureOptions, output_size
+from rawtool.stages.render import PictureOptions, exposure_reason, output_size, video_reason
 
 # The share of the image (per side) around its centre whose median depth is the default focus.
 CENTRE_WINDOW = 0.2
@@ -71,6 +71,11 @@ def default_focus(alpha) -> float:
     index = (weights * torch.arange(n, dtype=torch.float32)[:, None, None]).sum(0) / weights.sum(0).clamp_min(1e-6)
     dy, dx = max(1, int(h * CENTRE_WINDOW / 2)), max(1, int(w * CENTRE_WINDOW / 2))
     return float(index[h // 2 - dy : h // 2 + dy, w // 2 - dx : w // 2 + dx].median())
+
+
+def bake_reason(cached: bool) -> str:
+    """Why the MPI is baked anew (`cached`: a cached MPI exists, with another key)."""
+    return "the checkpoint or the baking options changed since the cached MPI" if cached else "no cached MPI"
 
 
 def load_cached_mpi(path, key: str):
@@ -153,20 +158,12 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
                 key=np.array(key),
                 depths=plane_depths(near, far, opts.planes).numpy(),
             )
-            wr.decide(
-                "mpi",
-                "baked",
-                "no cached MPI"
-                if not cached_path.is_file()
-                else "the checkpoint or the baking options changed since the cached MPI",
-            )
+            wr.decide("mpi", "baked", bake_reason(cached_path.is_file()))
             wr.timings["bake_s"] = round(time.perf_counter() - t0, 3)
         n = opts.planes
         if opts.focus_plane is not None:
             i_focus, why = float(opts.focus_plane), "--focus-plane"
         elif opts.focus_depth is not None:
-            if opts.focus_depth <= 0:
-                raise RawtoolError(f"--focus-depth {opts.focus_depth}: must be positive")
             i_focus, why = focus_index(opts.focus_depth, near, far, n), f"--focus-depth {opts.focus_depth:g}"
         else:
             i_focus, why = default_focus(alpha), "median depth of the image centre"
@@ -216,19 +213,9 @@ def run(scene: Scene, opts: DefocusOptions | None = None, progress: bool = True)
         wr.decide(
             "video",
             encoder[0] if frames and encoder else None,
-            "no focus pull asked for"
-            if not frames
-            else f"MP4 through ffmpeg from {encoder[0]}"
-            if encoder
-            else "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only",
+            video_reason(bool(frames), encoder[0] if encoder else None, "no focus pull asked for"),
         )
-        wr.decide(
-            "exposure",
-            white,
-            "fixed by --exposure"
-            if opts.exposure is not None
-            else f"97th percentile of training view {views.names[trained.train[0]]} at the reference exposure",
-        )
+        wr.decide("exposure", white, exposure_reason(True, opts.exposure is not None, views.names[trained.train[0]]))
         wr.figures.update(
             {
                 "planes": n,

@@ -335,6 +335,32 @@ def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
 # -- COLMAP ----------------------------------------------------------------------------------------------
 
 
+def camera_model_reason(model: str) -> str:
+    why = f"one {model} camera shared by all images"
+    return why + (" (COLMAP's default, one radial distortion term)" if model == "SIMPLE_RADIAL" else "")
+
+
+def matcher_reason(matcher: str, chosen: bool, n_images: int) -> str:
+    """`chosen`: set by --matcher rather than by the image count."""
+    if chosen:
+        return "chosen by --matcher"
+    if matcher == "exhaustive":
+        return f"{n_images} images ≤ {EXHAUSTIVE_MAX_IMAGES}: every pair matched"
+    return (
+        f"{n_images} images > {EXHAUSTIVE_MAX_IMAGES}: neighbours in name order + keyframe loop closure "
+        "(every 10th image; no vocabulary tree offline)"
+    )
+
+
+def feature_size_reason(size: int, width: int, height: int, downscaled: bool) -> str:
+    if downscaled:
+        return (
+            f"SIFT on images downscaled to {size} px (longest side of {width}×{height}); keypoints scaled back, "
+            "intrinsics in full-size pixels"
+        )
+    return f"SIFT at full size ({width}×{height})"
+
+
 def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) -> dict:
     """Estimate camera poses of SCENE with COLMAP (or read the poses it ships); returns the manifest."""
     cfg = cfg or PosesOptions()
@@ -390,34 +416,12 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
 
         longest = max(width, height)
         feature_scale = min(1.0, cfg.max_image_size / longest) if cfg.max_image_size and cfg.max_image_size > 0 else 1.0
-        w.decide(
-            "camera_model",
-            cfg.camera_model,
-            f"one {cfg.camera_model} camera shared by all images"
-            + (" (COLMAP's default, one radial distortion term)" if cfg.camera_model == "SIMPLE_RADIAL" else ""),
-        )
-        w.decide(
-            "matcher",
-            matcher,
-            (
-                "chosen by --matcher"
-                if cfg.matcher != "auto"
-                else f"{n_images} images {'≤' if matcher == 'exhaustive' else '>'} {EXHAUSTIVE_MAX_IMAGES}: "
-                + (
-                    "every pair matched"
-                    if matcher == "exhaustive"
-                    else "neighbours in name order + keyframe loop closure (every 10th image; "
-                    "no vocabulary tree offline)"
-                )
-            ),
-        )
+        w.decide("camera_model", cfg.camera_model, camera_model_reason(cfg.camera_model))
+        w.decide("matcher", matcher, matcher_reason(matcher, cfg.matcher != "auto", n_images))
         w.decide(
             "feature_size",
             round(longest * feature_scale),
-            f"SIFT on images downscaled to {round(longest * feature_scale)} px (longest side of {width}×{height}); "
-            "keypoints scaled back, intrinsics in full-size pixels"
-            if feature_scale < 1
-            else f"SIFT at full size ({width}×{height})",
+            feature_size_reason(round(longest * feature_scale), width, height, feature_scale < 1),
         )
 
         features: dict = {}

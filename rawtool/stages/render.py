@@ -151,10 +151,11 @@ def outputs_reason(hdr: bool) -> str:
     return "LDR baseline renders display sRGB: PNG, depth and opacity only (no HDR EXR)"
 
 
-def video_reason(has_path: bool, encoder: str | None) -> str:
-    """`encoder`: where the ffmpeg comes from, None without one."""
-    if not has_path:
-        return "no camera path asked for"
+def video_reason(has_frames: bool, encoder: str | None, nothing: str = "no camera path asked for") -> str:
+    """`encoder`: where the ffmpeg comes from, None without one; `nothing`: the reason when no
+    sequence was asked for."""
+    if not has_frames:
+        return nothing
     if encoder:
         return f"MP4 (H.264) through ffmpeg from {encoder}"
     return "no ffmpeg found (pip install imageio-ffmpeg, or ffmpeg on PATH): PNG sequence only"

@@ -106,6 +106,10 @@ def run_file(path: Path, output: Path, opts: TonemapOptions, linear_out: Path | 
     }
 
 
+def exposure_reason(fixed: bool, percentile: float) -> str:
+    return "fixed by --exposure" if fixed else f"each frame's {percentile:g}th percentile (eq. 25)"
+
+
 def run_scene(
     scene: Scene, opts: TonemapOptions, frames: list[str] | None = None, linear_out: bool = False, progress: bool = True
 ) -> dict:
@@ -123,7 +127,7 @@ def run_scene(
         )
     config = {**opts.config(), "frames": names, "linear_out": linear_out}
     with StageWriter(scene, "tonemap", config) as w:
-        w.record_inputs([scene.stage_dir("ingest") / "manifest.json"])
+        w.record_inputs(STAGE.inputs(scene))
         w.decide(
             "kernels",
             kernels.describe(),
@@ -136,12 +140,9 @@ def run_scene(
             rgb = linear_rgb_array(np.array(bayer[r["index"]]), pattern, np.asarray(r["raw_to_rgb"]))
             exr = w.path("exr", view=name) if linear_out else None
             exposures[name] = render_outputs(rgb, opts, w.path("png", view=name), exr)
+        fixed = opts.exposure is not None
         w.decide(
-            "exposure",
-            opts.exposure if opts.exposure is not None else f"p{opts.percentile:g}",
-            "fixed by --exposure"
-            if opts.exposure is not None
-            else f"each frame's {opts.percentile:g}th percentile (eq. 25)",
+            "exposure", opts.exposure if fixed else f"p{opts.percentile:g}", exposure_reason(fixed, opts.percentile)
         )
         w.figures.update(
             {"frames": len(names), "curve": opts.curve, "median_exposure": float(np.median(list(exposures.values())))}

@@ -1,0 +1,70 @@
+"""The reasons recorded with the stages' decisions: small pure functions, each branch."""
+
+from rawtool.stages import bounds, defocus, evaluate, poses, render, tonemap, train
+from rawtool.stages.bounds import BoundsOptions
+
+
+def test_train_reasons():
+    assert train.exposure_reason("raw", False) == "one shutter speed: no exposure scaling"
+    assert "per-shutter gains" in train.exposure_reason("raw", True)
+    assert train.exposure_reason("ldr", True).startswith("LDR baseline")
+    assert "CFA channel" in train.bayer_mask_reason("raw", False) and "linear DNG" in train.bayer_mask_reason(
+        "raw", True
+    )
+    assert train.saturation_reason(0).startswith("no saturated") and train.saturation_reason(7).startswith("7 ")
+    assert train.field_reason(None, 12, {}).startswith("no NoiseProfile")
+    assert "coarser" in train.field_reason(3.2, 12, {}) and "coarser" not in train.field_reason(20.0, 12, {})
+    assert train.field_reason(3.2, 12, {"resolution": (8, 8, 8)}) == "set by --set resolution=…"
+    assert train.holdout_reason(train.TrainOptions(holdout=("a",))) == "named views"
+    assert train.holdout_reason(train.TrainOptions(holdout_every=4)) == "every 4th view"
+
+
+def test_bounds_reasons():
+    default, tight = BoundsOptions(), BoundsOptions(tighten=True)
+    assert bounds.percentiles_reason(0.1, 99.9, default).endswith("(LLFF's imgs2poses)")
+    assert bounds.percentiles_reason(1, 99, tight).endswith("(--tighten)")
+    assert bounds.percentiles_reason(5, 95, BoundsOptions(percentiles=(5, 95))).endswith("beyond it")
+    assert "kept for 2 image(s)" in bounds.point_filter_reason(2.0, default, 2)
+    assert "kept" not in bounds.point_filter_reason(2.0, default, 0)
+    assert bounds.scene_bounds_reason(1, 1, True).endswith("no margin)")
+    assert "LLFF's near margin" in bounds.scene_bounds_reason(0.9, 1.2, False)
+    assert bounds.scene_bounds_reason(0.9, 1.0, False).endswith("largest image far")
+    assert bounds.layout_reason("forward", 4.9).startswith("every camera looks within 4.9°")
+    assert bounds.layout_reason("360", 80.0).startswith("viewing directions spread up to 80.0°")
+    assert bounds.layout_reason("360", None).startswith("set by --layout") and "radius 1" in bounds.layout_reason(
+        "360", None
+    )
+
+
+def test_poses_reasons():
+    assert "COLMAP's default" in poses.camera_model_reason("SIMPLE_RADIAL") and "(" not in poses.camera_model_reason(
+        "OPENCV"
+    )
+    assert poses.matcher_reason("exhaustive", True, 5) == "chosen by --matcher"
+    assert poses.matcher_reason("exhaustive", False, 5).startswith("5 images ≤ 100: every pair")
+    assert poses.matcher_reason("sequential", False, 300).startswith("300 images > 100: neighbours")
+    assert poses.feature_size_reason(1600, 4032, 3024, True).startswith("SIFT on images downscaled to 1600 px")
+    assert poses.feature_size_reason(640, 640, 480, False) == "SIFT at full size (640×480)"
+
+
+def test_picture_reasons():
+    assert render.exposure_reason(False, False, "v").startswith("LDR baseline")
+    assert render.exposure_reason(True, True, "v") == "fixed by --exposure"
+    assert "training view view_001" in render.exposure_reason(True, False, "view_001")
+    assert render.outputs_reason(True).startswith("camera-RGB") and "PNG, depth" in render.outputs_reason(False)
+    assert render.video_reason(False, "imageio-ffmpeg") == "no camera path asked for"
+    assert render.video_reason(False, None, "no focus pull asked for") == "no focus pull asked for"
+    assert render.video_reason(True, "PATH").endswith("from PATH") and "PNG sequence" in render.video_reason(True, None)
+    assert defocus.bake_reason(False) == "no cached MPI" and "changed" in defocus.bake_reason(True)
+    assert tonemap.exposure_reason(True, 97) == "fixed by --exposure" and "97th" in tonemap.exposure_reason(False, 97)
+
+
+def test_eval_reasons(tmp_path):
+    from rawtool.scene import Scene
+
+    assert evaluate.truth_reason({"a": "synth", "b": "synth"}) == "clean synthetic views (synth)"
+    assert evaluate.truth_reason({"a": "clean.dng"}) == "user-named clean frames (--truth)"
+    assert evaluate.truth_reason({"a": "synth", "b": "noisy held-out frame"}).startswith("per view: a: synth")
+    assert evaluate.ldr_reason(Scene(tmp_path), True) == "from train_ldr/"
+    assert "--mode ldr" in evaluate.ldr_reason(Scene(tmp_path), False)
+    assert evaluate.mask_reason(False).startswith("no foreground mask")
