@@ -161,7 +161,7 @@ class Stage:
     upstream: tuple[str, ...] = ()
     command: str | None = None  # the command that writes the folder, when not `rawtool NAME`
     argument: str = "scene"
-    progress: bool = True  # has a progress bar (gets --quiet)
+    progress: bool = True  # `run` takes `progress` (progress bars, which --quiet turns off)
     describe: Callable[[dict], None] | None = None
 
     def command_for(self, root) -> str:
@@ -260,13 +260,13 @@ def fmt(v) -> str:
 
 def command(stage: Stage) -> click.Command:
     """The click command of a declared stage: its argument, one option per field, `--json`
-    (and `--quiet` where it has progress bars); it makes the options, runs the stage on the
-    scene and prints the result."""
+    and `--quiet` (on every command, so that scripts may pass them to any); it makes the
+    options, runs the stage on the scene and prints the result."""
 
     def callback(**values):
         from rawtool.scene import Scene
 
-        as_json, quiet = values.pop("as_json"), values.pop("quiet", False)
+        as_json, quiet = values.pop("as_json"), values.pop("quiet")
         target = values.pop(stage.argument)
         opts = options_from_cli(stage.options, values)
         where = Scene(target) if stage.argument == "scene" else target
@@ -289,8 +289,7 @@ def command(stage: Stage) -> click.Command:
             help="Print the result (the stage's manifest) as JSON instead of a summary.",
         )
     )
-    if stage.progress:
-        params.append(click.Option(["--quiet", "-q", "quiet"], is_flag=True, help="No progress bars."))
+    params.append(click.Option(["--quiet", "-q", "quiet"], is_flag=True, help="No progress bars."))
     doc = (stage.run.__doc__ or stage.summary).strip().split("\n\n")[0]
     return click.Command(
         stage.name,
