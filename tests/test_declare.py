@@ -76,6 +76,9 @@ def test_the_python_api_refuses_what_the_command_line_refuses():
         TrainOptions(trainer={"colour": 1})
     with pytest.raises(RawtoolError, match="use --steps"):
         TrainOptions(trainer={"steps": 1})
+    with pytest.raises(RawtoolError, match="samples_per_ray='many': expected int"):
+        TrainOptions(trainer={"samples_per_ray": "many"})
+    assert TrainOptions(trainer={"lr_grid": 1, "resolution": (8, 8, 8), "field_options": {}}).trainer["lr_grid"] == 1
 
 
 def test_train_defaults_are_the_trainers():

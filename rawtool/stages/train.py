@@ -44,6 +44,17 @@ def parse_settings(items) -> dict:
     return out
 
 
+def _same_kind(value, default) -> bool:
+    """A `--set` value fits a TrainConfig field of this default (an int where a float is due)."""
+    if isinstance(default, bool) or default is None:
+        return isinstance(value, bool) or default is None
+    if isinstance(default, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if isinstance(default, (tuple, list)):
+        return isinstance(value, (tuple, list))
+    return isinstance(value, type(default)) and not isinstance(value, bool)
+
+
 def interval(default: float, between: str, flag: str):
     """An option of training seconds between two events (> 0)."""
     return option(default, f"Training seconds between {between}.", min=0, min_open=True, flags=(flag,))
@@ -111,6 +122,9 @@ class TrainOptions(Options):
                 raise RawtoolError(f"--set {key}: not a TrainConfig field; see nerf/config.py")
             if key in own:
                 raise RawtoolError(f"--set {key}: use --{key.replace('_', '-')}")
+            if not _same_kind(self.trainer[key], getattr(TrainConfig(), key)):
+                kind = type(getattr(TrainConfig(), key)).__name__
+                raise RawtoolError(f"--set {key}={self.trainer[key]!r}: expected {kind}, as its default")
 
     def train_config(self, space, width: int, height: int, snr: float | None) -> TrainConfig:
         """The trainer's configuration: these options, the field sized for the space, the image
