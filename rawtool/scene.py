@@ -242,6 +242,16 @@ class Scene:
         frames = json.loads(self.artifact("ingest", "frames").read_text())["frames"]
         return bayer, sat, frames, manifest
 
+    def synth_truth(self) -> dict | None:
+        """`synth/gt/cameras.json` where `synth` made the scene with its true geometry (the
+        cameras and depth ranges of a procedural scene), else None: no synth stage, or a scene
+        unprocessed from photos (`true_cameras` false: their cameras and depths are unknown)."""
+        path = self.artifact("synth", "cameras")
+        if self.read_manifest("synth") is None or not path.is_file():
+            return None
+        truth = json.loads(path.read_text())
+        return truth if truth.get("true_cameras", True) else None
+
     def state(self, stage: str) -> tuple[str, list[str]]:
         """('done' | 'stale' | 'missing', reasons) of a stage, upstream stages included."""
         spec = stage_table()[stage]

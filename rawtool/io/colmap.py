@@ -62,21 +62,14 @@ def quiet_colmap(level: int = 3):
 def decoded_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image that decodes without error. Decoders fill a truncated JPEG
     with grey and only flag it, so that flag is checked too: COLMAP would match the grey."""
-    import OpenImageIO as oiio
+    from rawtool.io.images import decode_pixels, open_image
 
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        first = (oiio.geterror().strip().splitlines() or ["unknown format"])[0]
-        raise RawtoolError(f"{path}: unreadable image ({first}); remove it or replace it with a valid JPEG/PNG")
+    inp = open_image(path)
     try:
-        pixels = inp.read_image(format="uint8")
-        problem = inp.geterror() if inp.has_error else ("no pixel data" if pixels is None else "")
+        decode_pixels(inp, path, "uint8")
         spec = inp.spec()
     finally:
         inp.close()
-    if problem:
-        problem = problem.strip().splitlines()[0].split(' ("')[0]  # the first error, without the path
-        raise RawtoolError(f"{path}: unreadable image ({problem}); remove it or replace it with a valid JPEG/PNG")
     return int(spec.width), int(spec.height)
 
 

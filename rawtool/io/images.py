@@ -85,6 +85,63 @@ def read_image(path) -> np.ndarray:
     return pixels
 
 
+def unreadable_image(path, problem: str) -> RawtoolError:
+    """The one-line error of an image file that does not decode: the decoder's first message,
+    without the path it quotes."""
+    problem = (problem.strip().splitlines() or ["unknown format"])[0]
+    problem = problem.replace(f' ("{path}")', "").replace(f'"{path}" ', "").strip()
+    return RawtoolError(f"{path}: unreadable image ({problem}); remove it or replace it with a valid JPEG/PNG")
+
+
+def open_image(path):
+    """An OpenImageIO `ImageInput` on the file, or the one-line error of `unreadable_image`."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise unreadable_image(path, oiio.geterror())
+    return inp
+
+
+def decode_pixels(inp, path, fmt: str = "float") -> np.ndarray:
+    """All pixels of an open image (H×W×C in `fmt`), or a one-line error. Decoders fill a
+    truncated JPEG with grey and only flag it, so that flag is checked too."""
+    pixels = inp.read_image(format=fmt)
+    problem = inp.geterror() if inp.has_error else ("no pixel data" if pixels is None else "")
+    if problem:
+        raise unreadable_image(path, problem)
+    return np.asarray(pixels)
+
+
+def image_header(path) -> tuple[int, int, int]:
+    """(width, height, EXIF orientation 1-8) of an image as stored, from its header alone
+    (orientation 1 when the file has none)."""
+    inp = open_image(path)
+    try:
+        spec = inp.spec()
+        orientation = spec.get_int_attribute("Orientation", 1)
+    finally:
+        inp.close()
+    return int(spec.width), int(spec.height), orientation if 1 <= orientation <= 8 else 1
+
+
+def read_photo(path) -> np.ndarray:
+    """A photo (JPEG, PNG, any 8/16-bit image) as stored, not reoriented: H×W×3 float32 codes
+    in [0, 1] (display-encoded, as the file holds them). Grey images become three equal
+    channels; an alpha channel is left out. One-line errors for files that do not decode
+    fully (`decode_pixels`)."""
+    inp = open_image(path)
+    try:
+        pixels = decode_pixels(inp, path, "float")
+    finally:
+        inp.close()
+    pixels = pixels.reshape(pixels.shape[0], pixels.shape[1], -1)
+    channels = pixels.shape[2]
+    if channels in (1, 2):  # grey, grey + alpha
+        return np.ascontiguousarray(np.repeat(pixels[..., :1], 3, axis=2), dtype=np.float32)
+    if channels in (3, 4):  # RGB, RGBA
+        return np.ascontiguousarray(pixels[..., :3], dtype=np.float32)
+    raise unreadable_image(path, f"{channels} channels, expected grey or RGB")
+
+
 def video_encoder() -> tuple[str, str] | None:
     """(source, path) of an ffmpeg executable: the one bundled by the optional `imageio-ffmpeg`
     package, else `ffmpeg` on PATH; None when there is neither (OpenImageIO writes no MP4)."""

@@ -108,10 +108,8 @@ def image_bounds(
 
 
 def _truth_ranges(scene: Scene) -> dict | None:
-    path = scene.artifact("synth", "cameras")
-    if scene.read_manifest("synth") is None or not path.is_file():
-        return None
-    return {v["name"]: v["depth_range"] for v in json.loads(path.read_text())["views"]}
+    truth = scene.synth_truth()
+    return None if truth is None else {v["name"]: v["depth_range"] for v in truth["views"]}
 
 
 def percentiles_reason(low: float, high: float, cfg: BoundsOptions) -> str:

@@ -190,10 +190,10 @@ def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:
 
 def _truth(scene: Scene) -> dict | None:
     """Ground-truth cameras by view name, and the scene extent, when `synth` made the scene."""
-    path = scene.artifact("synth", "cameras")
-    if scene.read_manifest("synth") is None or not path.is_file():
+    truth = scene.synth_truth()
+    if truth is None:
         return None
-    views = json.loads(path.read_text())["views"]
+    views = truth["views"]
     cameras = Cameras.from_synth_views(views)
     return {"c2w": dict(zip(cameras.names, cameras.c2w)), "extent": max(v["depth_range"][1] for v in views)}
 
@@ -488,7 +488,7 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
         if score:
             w.figures.update({k: v for k, v in score.items() if k != "alignment"})
         elif truth is None:
-            w.decide("ground_truth", None, "no synth ground truth: pose errors not measured")
+            w.decide("ground_truth", None, "no true cameras (not a procedural synth scene): pose errors not measured")
         return w.commit(PosesOutput("colmap", sorted(n for n in by_stem if n in cameras.names), unregistered))
 
 
