@@ -130,10 +130,11 @@ class Record:
     @classmethod
     def read(cls, scene, stage: str | None = None):
         """The record of `stage` (default: the class's) in the scene; a one-line error when the
-        stage has not run, or ran with a rawtool that wrote no record."""
+        stage has not run, or ran with a rawtool that wrote no record (or one without a field
+        added since)."""
         name = stage or cls.stage
         data = scene.require(name).get("output")
-        if data is None:
+        if data is None or any(f.name not in data for f in dataclasses.fields(cls)):
             raise RawtoolError(
                 f"{scene.stage_dir(name) / 'manifest.json'}: written by an older rawtool; "
                 f"rerun `rawtool {name.split('_')[0]} {scene.root}`"

@@ -4,14 +4,17 @@ Streams one frame at a time into memory-mappable `.npy` arrays (N×H×W for CFA 
 for linear DNGs), so 100 frames of 12 MP need the memory of one. Records per frame the
 levels, CFA pattern, colour transforms and exposure, and for the scene the decisions later
 stages follow: whether exposure scaling is needed (more than one shutter speed), whether a
-Bayer mask applies (CFA data) and any binning. An interrupted ingest (Ctrl-C, a kill) keeps
-its temp folder; rerun on the same files and options, it continues after the last frame it
-wrote.
+Bayer mask applies (CFA data), any binning, and the noise model later stages use: the DNG
+NoiseProfile, or, without one, shot and read noise estimated from the data
+(`rawtool.raw.noise.estimate_noise`, recorded per frame and for the scene in frames.json).
+An interrupted ingest (Ctrl-C, a kill) keeps its temp folder; rerun on the same files and
+options, it continues after the last frame it wrote.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -25,9 +28,11 @@ from rawtool.progress import progress as progress_bar
 from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
 from rawtool.raw.levels import normalise, saturated
+from rawtool.raw.noise import combine_estimates, estimate_noise
 from rawtool.scene import Scene, StageWriter, raw_inputs, write_json_atomic
 
 SHUTTER_TOLERANCE = 0.01  # shutter times within 1 % are one speed
+NOISE_TAG, NOISE_ESTIMATED, NOISE_NONE = "NoiseProfile tag", "estimated from the data", "none"
 DONE = "frames.done.json"  # in the temp folder: the records of the frames already written
 
 
@@ -42,6 +47,56 @@ def shutter_groups(times: list[float]) -> list[float]:
 
 def shutter_label(t: float) -> str:
     return f"1/{1 / t:.0f} s" if t < 1 else f"{t:g} s"
+
+
+def tag_pair(profile, binned: bool) -> list[float] | None:
+    """The (shot, read) pair of a DNG NoiseProfile (one pair, or one per colour plane: their
+    mean), divided by 4 for 2×2 binning (the mean of 4 pixels has a quarter of the variance)."""
+    if not profile or len(profile) < 2:
+        return None
+    pairs = np.asarray(profile[: len(profile) // 2 * 2], dtype=np.float64).reshape(-1, 2)
+    shot, read = pairs.mean(axis=0) / (4.0 if binned else 1.0)
+    return [float(shot), float(read)]
+
+
+def scene_noise(frames: list, binned: bool) -> dict:
+    """The scene's noise model: the NoiseProfile tag when every frame has one (the median over
+    frames), else the estimate from the data (`rawtool.raw.noise.combine_estimates`: one fit
+    through every frame's bins), else none. Returns {model, noise_profile, tag, untagged
+    (frames without one), estimate}."""
+    tags = [tag_pair(fr["metadata"].get("noise_profile"), binned) for fr in frames]
+    tag = [float(np.median([t[k] for t in tags])) for k in (0, 1)] if all(tags) else None
+    estimates = [fr["noise_estimate"] for fr in frames if fr.get("noise_estimate")]
+    estimate = combine_estimates(estimates) if estimates else {"channels": {}, "all": None, "frames": 0}
+    if tag is not None:
+        model, pair = NOISE_TAG, tag
+    elif estimate["all"] is not None:
+        model, pair = NOISE_ESTIMATED, estimate["all"]
+    else:
+        model, pair = NOISE_NONE, None
+    untagged = sum(t is None for t in tags)
+    return {"model": model, "noise_profile": pair, "tag": tag, "untagged": untagged, "estimate": estimate}
+
+
+def noise_reason(noise: dict, n_frames: int, binned: bool) -> str:
+    """The `noise_model` decision's why: the source, its (shot, read), and the estimate."""
+    estimate, tag = noise["estimate"], noise["tag"]
+
+    def pair(p) -> str:
+        return f"shot {p[0]:.3g}, read {p[1]:.3g}"
+
+    fitted = (
+        f"fitted to the data (variance = shot·x + read, one line through the bins of {estimate['frames']} of "
+        f"{n_frames} frames): {pair(estimate['all'])}"
+        if estimate["all"]
+        else "nothing could be fitted to the data (a linear DNG, or no usable pixels)"
+    )
+    if noise["model"] == NOISE_TAG:
+        return f"every DNG has a NoiseProfile: {pair(tag)}{' (÷4 for --bin)' if binned else ''}; {fitted}"
+    untagged = f"{noise['untagged']} of {n_frames} frames have no NoiseProfile tag"
+    if noise["model"] == NOISE_ESTIMATED:
+        return f"{untagged}: {fitted}"
+    return f"{untagged} and {fitted}: later stages take the data as noise-free"
 
 
 def _check_consistent(metas) -> None:
@@ -77,6 +132,8 @@ class IngestOutput(Record):
     linear: bool  # a linear (demosaiced) DNG: no Bayer mask
     exposure_scaling: bool  # more than one shutter speed
     shutter_speeds: list
+    noise_profile: list | None  # [shot, read] of the data as ingested (variance = shot·x + read), or None
+    noise_model: str  # where it comes from: NOISE_TAG, NOISE_ESTIMATED or NOISE_NONE
 
 
 def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) -> dict:
@@ -119,6 +176,7 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
             for warning in m.warnings:
                 wr.warn(warning)
         todo = list(zip(files, metas, times))[len(frames) :]
+        noise_s = 0.0
         with (
             NpyStackWriter(wr.path("bayer"), shape, np.float32, resume=bool(frames)) as bayer,
             NpyStackWriter(wr.path("saturated"), shape, bool, resume=bool(frames)) as sat,
@@ -127,6 +185,9 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
                 z, s = normalised_frame(f, m, bin2x2)
                 bayer.write(i, z)
                 sat.write(i, s)
+                t_noise = time.perf_counter()
+                estimate = None if linear else estimate_noise(z, m.cfa_pattern, s)
+                noise_s += time.perf_counter() - t_noise
                 frames.append(
                     {
                         "index": i,
@@ -140,12 +201,16 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
                         "saturated_fraction": float(s.mean()),
                         "below_zero_fraction": float((z < 0).mean()),
                         "mean": float(z.mean()),
+                        "noise_estimate": estimate,
                         "metadata": m.to_json(),
                     }
                 )
                 write_json_atomic(done_path, frames)  # frame i is on disk: an interrupted run resumes after it
         done_path.unlink()
-        write_json_atomic(wr.path("frames"), {"frames": frames})
+        noise = scene_noise(frames, bin2x2)
+        write_json_atomic(wr.path("frames"), {"frames": frames, "noise": noise})
+        wr.decide("noise_model", noise["model"], noise_reason(noise, len(frames), bin2x2))
+        wr.timings["noise_estimate_s"] = round(noise_s, 3)
 
         if len(distinct) == 1:
             wr.decide(
@@ -176,9 +241,16 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
                 "shutter_speeds": distinct,
                 "saturated_fraction": float(np.mean([fr["saturated_fraction"] for fr in frames])),
                 "below_zero_fraction": float(np.mean([fr["below_zero_fraction"] for fr in frames])),
+                "noise_profile": noise["noise_profile"],
+                "noise_estimate": {  # [shot, read] per channel and pooled, 4 significant digits
+                    c: None if p is None else [float(f"{v:.4g}") for v in p]
+                    for c, p in {**noise["estimate"]["channels"], "all": noise["estimate"]["all"]}.items()
+                },
             }
         )
-        return wr.commit(IngestOutput(len(files), w, h, linear, len(distinct) > 1, distinct))
+        return wr.commit(
+            IngestOutput(len(files), w, h, linear, len(distinct) > 1, distinct, noise["noise_profile"], noise["model"])
+        )
 
 
 STAGE = Stage("ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs)

@@ -66,9 +66,8 @@ class TrainOptions(Options):
     `TrainConfig`: one source) and the data split; `trainer` sets any other TrainConfig field."""
 
     steps: int = option(TrainConfig.steps, "Training steps (the schedule's length).", min=1)
-    time_budget: float = option(
-        TrainConfig.time_budget, "Seconds of training; the schedule ends with the budget (0: steps only).", min=0
-    )
+    # The command line trains for a time; the backend's default is steps only (the reproducible run).
+    time_budget: float = option(150.0, "Seconds of training; the schedule ends with the budget (0: steps only).", min=0)
     device: str = option(TrainConfig.device, "Torch device.", choices=("cpu", "cuda"))
     seed: int = option(TrainConfig.seed, "Random seed (reproducible with --time-budget 0).")
     mode: str = option(
@@ -156,8 +155,9 @@ def stage_name(mode: str) -> str:
 
 
 def signal_to_noise(frames, noise_profile) -> float | None:
-    """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the DNG NoiseProfile (first
-    channel's pair); None without one."""
+    """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the scene's (shot, read)
+    (`IngestOutput.noise_profile`: the DNG NoiseProfile, or the estimate from the data); None
+    without one."""
     if not noise_profile:
         return None
     shot, read = float(noise_profile[0]), float(noise_profile[1])
@@ -186,14 +186,17 @@ def saturation_reason(saturated: int) -> str:
     return f"{saturated} saturated pixels left out of the loss" if saturated else "no saturated pixels: no mask needed"
 
 
-def field_reason(snr: float | None, low_snr: float, settings: dict) -> str:
+def field_reason(snr: float | None, low_snr: float, settings: dict, noise_model: str | None = None) -> str:
+    """Why the field has its size; `noise_model` says where the SNR's noise came from (ingest's
+    `noise_model`: the NoiseProfile tag or the estimate from the data)."""
     if "resolution" in settings:
         return "set by --set resolution=…"
     if snr is None:
-        return "no NoiseProfile: colour at the image's resolution"
+        return "no NoiseProfile tag and no noise estimated from the data: colour at the image's resolution"
+    source = f" (noise: {noise_model})" if noise_model else ""
     if snr < low_snr:
-        return f"SNR {snr:.1f} < {low_snr:g}: a coarser colour grid that averages the noise"
-    return f"SNR {snr:.1f}: colour at the image's resolution"
+        return f"SNR {snr:.1f}{source} < {low_snr:g}: a coarser colour grid that averages the noise"
+    return f"SNR {snr:.1f}{source}: colour at the image's resolution"
 
 
 def holdout_reason(opts: TrainOptions) -> str:
@@ -212,6 +215,7 @@ class Prepared:
     train: list  # view indices
     test: list
     snr: float | None
+    noise_model: str  # where snr's (shot, read) came from (IngestOutput.noise_model)
     saturated: int
     linear: bool
     multi_exposure: bool
@@ -231,6 +235,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from rawtool.raw.align import aligned_srgb_psnr
     from rawtool.raw.cfa import demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
+    from rawtool.stages.ingest import IngestOutput
     from rawtool.stages.views import ground_truth, load_views, split
 
     views = load_views(scene)
@@ -292,7 +297,8 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
                 scores.append(aligned_srgb_psnr(pred, display.numpy(), None))
         return float(np.mean(scores))
 
-    snr = signal_to_noise(stack[train_idx], frame[0]["metadata"].get("noise_profile"))
+    ingested = IngestOutput.read(scene)
+    snr = signal_to_noise(stack[train_idx], ingested.noise_profile)
     noisy = [aligned_srgb_psnr(noisy_rgb[i], t, raw_to_rgb) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
@@ -303,6 +309,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         train_idx,
         test_idx,
         snr,
+        ingested.noise_model,
         int(sat.sum()),
         linear,
         multi,
@@ -340,7 +347,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         wr.decide(
             "field_resolution",
             {"colour": list(cfg.resolution), "density_ratio": cfg.field_options.get("density_ratio")},
-            field_reason(p.snr, trainer.LOW_SNR, opts.trainer),
+            field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model),
         )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
         wr.decide(
