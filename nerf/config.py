@@ -14,9 +14,7 @@ class TrainConfig:
     """Every option of a training run (defaults: the fast CPU configuration for RawNeRF)."""
 
     steps: int = 3000
-    time_budget: float | None = (
-        150.0  # seconds of training; the schedule then ends with the budget (None, 0: steps only)
-    )
+    time_budget: float | None = None  # seconds of training; the schedule then ends with the budget (None: steps)
     batch_rays: int = 2048
     seed: int = 0
     device: str = "cpu"

@@ -87,8 +87,9 @@ def test_train_defaults_are_the_trainers():
     from rawtool.stages.train import TrainOptions
 
     opts, cfg = TrainOptions(), TrainConfig()
+    assert opts.time_budget == 150 and cfg.time_budget is None  # the stage trains for a time, the backend for steps
     for f in dataclasses.fields(TrainOptions):
-        if hasattr(cfg, f.name):
+        if hasattr(cfg, f.name) and f.name != "time_budget":
             assert getattr(opts, f.name) == getattr(cfg, f.name), f.name
     assert cli_defaults(next(s for s in COMMANDS if s.name == "train")).regulariser_weight == cfg.regulariser_weight
 
