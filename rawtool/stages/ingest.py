@@ -253,11 +253,11 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         )
 
 
-STAGE = Stage("ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs)
-
-
 def normalised_frame(path, meta, bin2x2: bool):
     """(eq. 22 normalised float32 frame, saturation mask) of one raw file, binned if asked."""
     dn = read_pixels(path, meta)
     z, s = normalise(dn, meta.black_level, meta.white_level), saturated(dn, meta.white_level)
     return bin_bayer_2x2(z, s) if bin2x2 else (z, s)
+
+
+STAGE = Stage("ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs)

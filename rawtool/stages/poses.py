@@ -115,12 +115,19 @@ class PosesOptions(Options):
 
 @dataclass
 class PosesOutput(Record):
-    """What `poses` hands on (the cameras themselves are in `cameras.json`)."""
+    """What `poses` hands on; `cameras(scene)` reads the registered views' cameras."""
 
     stage: ClassVar[str] = "poses"
     source: str  # "colmap" | "sparse/0" | "poses_bounds.npy"
     registered: list
     unregistered: list
+
+    @staticmethod
+    def cameras(scene: Scene) -> Cameras:
+        """The cameras of the registered views (`poses/cameras.json`), in its order."""
+        path = scene.artifact("poses", "cameras")
+        scene.require("poses")
+        return Cameras.from_json(json.loads(path.read_text()), path)
 
 
 def parse_options(items) -> dict:

@@ -10,7 +10,6 @@ DNGs) at their own exposure; `ratio` is t_i / t_max (1 for the longest shutter).
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,13 +17,13 @@ import numpy as np
 import torch
 
 from nerf.rays import Cameras
-from rawtool.cameras import Cameras as PosedCameras
 from rawtool.errors import RawtoolError
 from rawtool.io.images import read_exr
 from rawtool.raw.align import truth_white
 from rawtool.scene import Scene
 from rawtool.stages.bounds import BoundsOutput
 from rawtool.stages.ingest import IngestOutput
+from rawtool.stages.poses import PosesOutput
 
 
 def split(names: list[str], every: int, named: list[str]) -> tuple[list[int], list[int]]:
@@ -95,10 +94,9 @@ class PosedViews:
 def load_views(scene: Scene) -> PosedViews:
     """The posed views of an ingested, posed and bounded scene."""
     bayer, saturated, frames, _ = scene.load_ingest()
-    scene.require("poses")
+    posed = PosesOutput.cameras(scene)
     scene.require("bounds")
     path = scene.artifact("poses", "cameras")
-    posed = PosedCameras.from_json(json.loads(path.read_text()), path)
     limits = BoundsOutput.read(scene)
     by_name = {f["name"]: f for f in frames}
     names = [n for n in posed.names if n in by_name]
