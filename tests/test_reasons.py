@@ -68,3 +68,18 @@ def test_eval_reasons(tmp_path):
     assert evaluate.ldr_reason(Scene(tmp_path), True) == "from train_ldr/"
     assert "--mode ldr" in evaluate.ldr_reason(Scene(tmp_path), False)
     assert evaluate.mask_reason(False).startswith("no foreground mask")
+
+
+def test_heldout_views_are_scored_at_a_bounded_size():
+    import numpy as np
+
+    assert train.eval_factor(240, 180) == 1 and train.eval_factor(504, 378) == 2
+    k = train.eval_factor(4032, 3024)
+    assert (4032 // k) * (3024 // k) <= train.EVAL_PIXELS < (4032 // (k - 1)) * (3024 // (k - 1))
+    image = np.arange(5 * 7 * 3, dtype=np.float32).reshape(5, 7, 3)
+    means = train.block_mean(image, 2)
+    assert means.shape == (2, 3, 3)
+    np.testing.assert_allclose(means[1, 2], image[2:4, 4:6].reshape(-1, 3).mean(0))
+    assert train.block_mean(image, 1) is image
+    assert train.eval_size_reason((240, 180), 240, 180) == "held-out views scored at full size"
+    assert "at 252×189" in train.eval_size_reason((252, 189), 504, 378)

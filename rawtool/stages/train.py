@@ -203,6 +203,36 @@ def holdout_reason(opts: TrainOptions) -> str:
     return "named views" if opts.holdout else f"every {opts.holdout_every}th view"
 
 
+# Pixels per held-out view scored during training (larger views are scored at 1/k size).
+EVAL_PIXELS = 65536
+
+
+def eval_factor(width: int, height: int, pixels: int = EVAL_PIXELS) -> int:
+    """The smallest integer k with (width/k)·(height/k) ≤ `pixels`."""
+    k = max(1, math.ceil(math.sqrt(width * height / pixels)))
+    while (width // k) * (height // k) > pixels:
+        k += 1
+    return k
+
+
+def block_mean(image: np.ndarray, k: int) -> np.ndarray:
+    """Means of the k×k blocks of an H×W(×C) image (the bottom and right remainders left out)."""
+    if k == 1:
+        return image
+    h, w = image.shape[0] // k * k, image.shape[1] // k * k
+    blocks = image[:h, :w].reshape(h // k, k, w // k, k, *image.shape[2:])
+    return blocks.mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
+def eval_size_reason(size: tuple, width: int, height: int) -> str:
+    if size == (width, height):
+        return "held-out views scored at full size"
+    return (
+        f"held-out views scored during training at {size[0]}×{size[1]} (block means of the references; "
+        f"{width}×{height} views would cost more than the training): `rawtool eval` scores at full size"
+    )
+
+
 @dataclass
 class Prepared:
     """Everything a training run of the scene needs (see `prepare`)."""
@@ -222,6 +252,7 @@ class Prepared:
     layout: str
     against: str  # what held-out PSNR is measured against
     noisy_psnr: float | None  # the noisy input's PSNR on the scored held-out views (with a truth)
+    eval_size: tuple  # (width, height) at which held-out views are scored during training
 
 
 def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
@@ -231,7 +262,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from nerf import trainer
     from nerf.losses import training_mask
     from nerf.rays import contracted_space_for, ndc_space_for
-    from nerf.views import render_view
+    from nerf.views import render_view, resize_cameras
     from rawtool.raw.align import aligned_srgb_psnr
     from rawtool.raw.cfa import demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
@@ -275,9 +306,18 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         shutter=shutter[sel] if multi and raw_mode else None,
     )
 
+    # Held-out views are scored during training at 1/k size (k×k block means of the references,
+    # one ray per block centre): a few 12 MP renders every 30 s would cost more than the training.
+    k = eval_factor(w, h)
+    small = resize_cameras(
+        type(cameras)(cameras.c2w, cameras.intrinsics, cameras.distortion, w // k * k, h // k * k), w // k, h // k
+    )
     truths = {i: ground_truth(scene, names[i]) for i in test_idx[: opts.eval_views]}
     has_truth = all(t is not None for t in truths.values())
-    noisy_rgb = {i: (stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy() for i in truths}
+    truths = {i: None if t is None else block_mean(t[..., :3], k) for i, t in truths.items()}
+    noisy_rgb = {
+        i: block_mean((stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy(), k) for i in truths
+    }
 
     def evaluate(model) -> float:
         scores = []
@@ -285,7 +325,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
             reference = truth if truth is not None else noisy_rgb[i]
             pred = render_view(
                 model,
-                cameras,
+                small,
                 i,
                 ratio=ratio[i] if data.ratio is not None else None,
                 shutter=shutter[i] if data.shutter is not None else None,
@@ -316,6 +356,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         views.layout,
         "clean ground truth (synth)" if has_truth else "noisy held-out frames",
         float(np.mean(noisy)) if noisy else None,
+        (w // k, h // k),
     )
 
 
@@ -350,6 +391,8 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
             field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model),
         )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
+        width, height = data.cameras.width, data.cameras.height
+        wr.decide("heldout_size", list(p.eval_size), eval_size_reason(p.eval_size, width, height))
         wr.decide(
             "heldout_reference", p.against, f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {p.against}"
         )
