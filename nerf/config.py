@@ -24,6 +24,9 @@ class TrainConfig:
     regulariser: str = "weight_variance"  # or "distortion" or "none"
     regulariser_weight: float = 0.1
     regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
+    tv_weight: float = 0.0  # total variation of the colour grid (`losses.grid_tv`, on `tv_vertices` random vertices)
+    tv_density_weight: float = 0.0  # the same on the density grid
+    tv_vertices: int = 16384
     lr_density: float = 0.1
     lr_grid: float = 0.1
     lr_net: float = 0.01

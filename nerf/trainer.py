@@ -110,47 +110,66 @@ def resolution_at(cfg: TrainConfig, step: int) -> tuple:
     return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
 
 
-# Below this signal-to-noise ratio the colour grid coarsens (see `field_size`).
+# Below this signal-to-noise ratio the grids are smoothed by total variation (see `field_size`).
 LOW_SNR = 12.0
+# The total-variation weight (`losses.grid_tv`, colour and density grids) of noisy data.
+LOW_SNR_TV = 0.1
 
 
 def field_size(space, width: int, height: int, snr: float | None = None, longest: int = 256):
-    """(colour resolution, density_ratio) for a space, an image size and the data's SNR.
+    """(colour resolution, density_ratio, tv_weight) for a space, an image size and the data's SNR.
 
     In NDC, x and y follow the reference image's pixels (its longest side capped at
     `longest`): colour at that resolution with 64 vertices in disparity, density at half of
-    it. Noisy data (SNR = mean signal / its noise σ below LOW_SNR) gets a colour grid coarser
-    in x and y by SNR / LOW_SNR (at most 4×) and 16 in disparity, density at (x/2, y/2, 64):
-    a colour vertex must average enough pixels, or it fits their noise. Dark preset (SNR 3.2,
-    benchmarks/nerf_speed.py): colour (256, 192, 64) 12.9 dB after 180 s (gains 7-18 % off);
-    (128, 96, 16) 20.6 dB after 60 s but 17.4 dB after 180 s as it fits the noise; (64, 48,
-    16) 21.5 dB after 120 s and still rising, gains within 2.9 %.
+    it. Noisy data (SNR = mean signal / its noise σ below LOW_SNR) keeps the colour's x and y
+    but 16 in disparity, density at (x/2, y/2, 64), and a total-variation penalty of weight
+    LOW_SNR_TV on both grids, so that neighbouring vertices average the noise instead of
+    fitting it. Measured on LLFF fern as a dark raw burst (SNR 3.0, 504×378, 1000 steps,
+    held-out full-size PSNR, noisy input 14.76 dB): colour (64, 48, 16) without TV (the earlier
+    rule: coarser by SNR / LOW_SNR, at most 4×) 18.94 dB, (128, 96, 16) 18.70, (128, 96, 16)
+    + TV 0.1 19.21, + TV 1.0 18.53, (256, 192, 16) + TV 0.1 19.79. On the clean scene 504 px
+    wide scored 20.83 dB against 20.72 at 256 for 1.4× the step time: the cap stays 256.
+    Dark preset (SNR 3.2, benchmarks/nerf_speed.py), without TV: colour (256, 192, 64) 12.9 dB
+    after 180 s; (128, 96, 16) 17.4 dB after 180 s as it fits the noise.
     A contracted 360° cube gets `longest`/2 per axis."""
     if space.to_dict()["kind"] != "ndc":
-        return (longest // 2,) * 3, 0.5
+        return (longest // 2,) * 3, 0.5, 0.0
     scale = min(1.0, longest / max(width, height))
     x, y = max(2, round(width * scale)), max(2, round(height * scale))
     if snr is None or snr >= LOW_SNR:
-        return (x, y, 64), 0.5
-    k = max(0.25, snr / LOW_SNR)
-    colour = (max(2, round(x * k)), max(2, round(y * k)), 16)
-    return colour, (0.5 * x / colour[0], 0.5 * y / colour[1], 4.0)
+        return (x, y, 64), 0.5, 0.0
+    return (x, y, 16), (0.5, 0.5, 4.0), LOW_SNR_TV
 
 
-def sized(cfg: TrainConfig, resolution, density_ratio=0.5) -> TrainConfig:
-    """`cfg` with the final colour `resolution`, an initial one at half of it (coarse-to-fine)
-    and the density grid at `density_ratio` × the colour's."""
+def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.0) -> TrainConfig:
+    """`cfg` with the final colour `resolution`, an initial one at half of it (coarse-to-fine),
+    the density grid at `density_ratio` × the colour's and `tv_weight` on both grids."""
     return replace(
         cfg,
         resolution=tuple(resolution),
         initial_resolution=tuple(max(2, r // 2) for r in resolution),
         field_options={**cfg.field_options, "density_ratio": density_ratio},
+        tv_weight=tv_weight,
+        tv_density_weight=tv_weight,
     )
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
     ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
     return cfg.regulariser_weight * ramp
+
+
+def grid_penalty(cfg: TrainConfig, field_, generator=None):
+    """`tv_weight` × the colour grid's and `tv_density_weight` × the density grid's total
+    variation (`losses.grid_tv`) on `tv_vertices` random vertices of each (dense grids only);
+    0 when both weights are 0."""
+    total = 0.0
+    for weight, encoder in ((cfg.tv_weight, field_.colour_encoder), (cfg.tv_density_weight, field_.density_encoder)):
+        table = getattr(encoder, "table", None)
+        if weight > 0 and table is not None:
+            rows = torch.randint(0, table.shape[0], (cfg.tv_vertices,), generator=generator).to(table.device)
+            total = total + weight * losses.grid_tv(table, encoder.resolution, rows)
+    return total
 
 
 def build_model(
@@ -390,6 +409,7 @@ def train(
             loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
             if regulariser is not None and cfg.regulariser_weight > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
+            loss = loss + grid_penalty(cfg, model.field, generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             params = [q for g in optimizer.param_groups for q in g["params"]]

@@ -13,7 +13,9 @@ def test_train_reasons():
     )
     assert train.saturation_reason(0).startswith("no saturated") and train.saturation_reason(7).startswith("7 ")
     assert train.field_reason(None, 12, {}).startswith("no NoiseProfile")
-    assert "coarser" in train.field_reason(3.2, 12, {}) and "coarser" not in train.field_reason(20.0, 12, {})
+    noisy, clean = train.field_reason(3.2, 12, {}, "NoiseProfile tag", 0.1), train.field_reason(20.0, 12, {})
+    assert "total variation 0.1" in noisy and "(noise: NoiseProfile tag)" in noisy and "≤ 256" in noisy
+    assert "total variation" not in clean and "≤ 256" in clean
     assert train.field_reason(3.2, 12, {"resolution": (8, 8, 8)}) == "set by --set resolution=…"
     assert train.holdout_reason(train.TrainOptions(holdout=("a",))) == "named views"
     assert train.holdout_reason(train.TrainOptions(holdout_every=4)) == "every 4th view"

@@ -186,17 +186,24 @@ def saturation_reason(saturated: int) -> str:
     return f"{saturated} saturated pixels left out of the loss" if saturated else "no saturated pixels: no mask needed"
 
 
-def field_reason(snr: float | None, low_snr: float, settings: dict, noise_model: str | None = None) -> str:
+def field_reason(
+    snr: float | None, low_snr: float, settings: dict, noise_model: str | None = None, tv: float = 0.0
+) -> str:
     """Why the field has its size; `noise_model` says where the SNR's noise came from (ingest's
-    `noise_model`: the NoiseProfile tag or the estimate from the data)."""
+    `noise_model`: the NoiseProfile tag or the estimate from the data); `tv` the total-variation
+    weight on the grids (`nerf.trainer.field_size` gives LOW_SNR_TV to noisy data)."""
     if "resolution" in settings:
         return "set by --set resolution=…"
+    cap = "x, y at the image's pixels (longest side ≤ 256: 504 px gained 0.1 dB on fern for 1.4× the step time)"
     if snr is None:
-        return "no NoiseProfile tag and no noise estimated from the data: colour at the image's resolution"
+        return f"no NoiseProfile tag and no noise estimated from the data: colour {cap}"
     source = f" (noise: {noise_model})" if noise_model else ""
     if snr < low_snr:
-        return f"SNR {snr:.1f}{source} < {low_snr:g}: a coarser colour grid that averages the noise"
-    return f"SNR {snr:.1f}{source}: colour at the image's resolution"
+        return (
+            f"SNR {snr:.1f}{source} < {low_snr:g}: colour {cap}, 16 in disparity, total variation {tv:g} on both"
+            " grids to average the noise (on dark fern +0.85 dB over a 4× coarser colour grid)"
+        )
+    return f"SNR {snr:.1f}{source}: colour {cap}"
 
 
 def holdout_reason(opts: TrainOptions) -> str:
@@ -388,7 +395,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         wr.decide(
             "field_resolution",
             {"colour": list(cfg.resolution), "density_ratio": cfg.field_options.get("density_ratio")},
-            field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model),
+            field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight),
         )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
         width, height = data.cameras.width, data.cameras.height
