@@ -371,12 +371,9 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
     """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in
     SCENE/train/ (SCENE/train_ldr/ with --mode ldr)."""
     from nerf import trainer
+    from rawtool.stages.views import check_device
 
-    if opts.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise RawtoolError("--device cuda: torch sees no CUDA device here; use --device cpu")
+    check_device(opts.device)
     p = prepare(scene, opts)
     data, cfg = p.data, p.config
     config = {**opts.config(), "train_config": json.loads(json.dumps(asdict(cfg)))}
