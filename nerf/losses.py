@@ -12,6 +12,7 @@ normalises by the mask sum); regularisers are means over rays.
 import torch
 
 from nerf.config import EPSILON, POWER
+from nerf.fields.interp import gather_rows
 
 # Floor of the loss weight's denominator: keeps ε → 0 with ŷ → 0 finite (1e-8 ≪ any ε used).
 MIN_DENOMINATOR = 1e-8
@@ -95,16 +96,17 @@ def grid_tv(table, resolution, vertices=None):
     (i, j, k) is row (i·Y + j)·Z + k): the mean over `vertices` (int64 rows; None: all) of
     Σ over the three axes and the channels of the squared forward difference to the next
     vertex (0 at the last vertex of an axis, which has none). Plenoxels' TV on a random subset
-    of cells: cheap, and 0 for a constant grid (empty or opaque alike)."""
+    of cells: cheap, and 0 for a constant grid (empty or opaque alike). Rows are read through
+    `gather_rows`, so a row-sparse table's gradient stays sparse."""
     nx, ny, nz = (int(r) for r in resolution)
     if vertices is None:
         vertices = torch.arange(nx * ny * nz, device=table.device)
     if len(vertices) == 0:
         return table.sum() * 0.0
     i, j, k = vertices // (ny * nz), (vertices // nz) % ny, vertices % nz
-    centre = table[vertices]
+    centre = gather_rows(table, vertices)
     total = centre.new_zeros(())
     for inside, step in ((i < nx - 1, ny * nz), (j < ny - 1, nz), (k < nz - 1, 1)):
-        neighbour = table[torch.where(inside, vertices + step, vertices)]
+        neighbour = gather_rows(table, torch.where(inside, vertices + step, vertices))
         total = total + ((neighbour - centre).square().sum(-1) * inside).sum()
     return total / len(vertices)

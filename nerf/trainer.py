@@ -14,7 +14,7 @@ Training seconds exclude held-out evaluation and checkpoint writing, so `wall_s`
 step-limited run is bit-reproducible for a seed, a time-limited one is not.
 Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename) and
 `metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
-against its noisy targets, peak 1), heldout_psnr (when `evaluate` ran), lr, samples_per_ray
+against its noisy targets, peak 1), heldout_psnr and heldout_ssim (when `evaluate` ran), lr, samples_per_ray
 (after culling), occupied (fraction of the occupancy grid), skipped_steps (NaN guard).
 """
 
@@ -35,6 +35,7 @@ from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
 from nerf.model import RadianceModel
+from nerf.optim import FieldOptimizer
 from nerf.rays import Cameras, pixel_centres, pixel_rays, space_from_dict
 from nerf.sampling import OccupancyGrid
 
@@ -46,6 +47,7 @@ METRIC_COLUMNS = (
     "loss",
     "train_psnr",
     "heldout_psnr",
+    "heldout_ssim",
     "lr",
     "samples_per_ray",
     "occupied",
@@ -79,6 +81,7 @@ class TrainResult:
     wall_s: float
     skipped_steps: int
     heldout_psnr: float | None
+    heldout_ssim: float | None
     checkpoint: Path
 
 
@@ -202,13 +205,27 @@ def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
     return float(level.float().mean())
 
 
-def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> torch.optim.Adam:
+# Tables with more rows than this get row-sparse Adam (`nerf.optim`). Measured on clean LLFF fern
+# (1000 steps, full-size held-out PSNR): at (256, 192, 64) dense 20.72 dB, row-sparse 20.54 dB
+# for a step time within the machine's noise; at (512, 384, 64) row-sparse steps take 0.63× as long.
+SPARSE_TABLE_ROWS = 4 * 2**20
+
+
+def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> FieldOptimizer:
+    """Adam (β = 0.9, 0.99; ε = 1e-15): row-sparse on the density and colour tables of more than
+    SPARSE_TABLE_ROWS rows, dense on the others, the networks and the exposure gains; each
+    group's `base_lr` is what the schedule scales."""
     groups = model.field.parameter_groups()
-    lrs = {"density": cfg.lr_density, "grid": cfg.lr_grid, "net": cfg.lr_net}
-    params = [{"params": groups[k], "lr": lr, "base_lr": lr} for k, lr in lrs.items() if groups[k]]
+    group = lambda params, lr: {"params": params, "lr": lr, "base_lr": lr}  # noqa: E731
+    sparse, dense = [], []
+    for key, lr in (("density", cfg.lr_density), ("grid", cfg.lr_grid), ("net", cfg.lr_net)):
+        for big in (True, False):
+            params = [q for q in groups[key] if (key != "net" and q.shape[0] > SPARSE_TABLE_ROWS) == big]
+            if params:
+                (sparse if big else dense).append(group(params, lr))
     if model.exposure is not None:
-        params.append({"params": list(model.exposure.parameters()), "lr": cfg.lr_net, "base_lr": cfg.lr_net})
-    return torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15, fused=True)
+        dense.append(group(list(model.exposure.parameters()), cfg.lr_net))
+    return FieldOptimizer(sparse, dense)
 
 
 def sample_batch(data: TrainData, n: int, generator, device):
@@ -236,16 +253,21 @@ def sample_batch(data: TrainData, n: int, generator, device):
     return tuple(move(x) for x in (origins, dirs, target, channel_mask, ratio, shutter))
 
 
-def clip_gradients(params, clip_value: float, clip_norm: float) -> bool:
-    """Clip by value, then by global norm (the official code's order). Returns False, leaving
-    gradients untouched, when any gradient is NaN or infinite (the step is to be skipped)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads or not all(torch.isfinite(g).all() for g in grads):
+def clip_gradients(grads: list, clip_value: float, clip_norm: float) -> bool:
+    """Clip gradient tensors in place by value, then by their global norm (the official code's
+    order; torch's clip_grad_norm_ scale max_norm / (norm + 1e-6)). Returns False, leaving them
+    untouched, when any is NaN or infinite (the step is to be skipped)."""
+    if not grads or not all(bool(torch.isfinite(g).all()) for g in grads):
         return False
     if clip_value > 0:
-        torch.nn.utils.clip_grad_value_(params, clip_value)
+        for g in grads:
+            g.clamp_(-clip_value, clip_value)
     if clip_norm > 0:
-        torch.nn.utils.clip_grad_norm_(params, clip_norm)
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        scale = clip_norm / (float(norm) + 1e-6)
+        if scale < 1:
+            for g in grads:
+                g.mul_(scale)
     return True
 
 
@@ -314,13 +336,16 @@ class MetricsLog:
 
 
 def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
+    """`heldout`: the scores of an evaluation at this step ({"psnr", optional "ssim"}), or None."""
     n = max(totals["count"], 1)
+    scores = heldout or {}
     return {
         "step": step,
         "wall_s": f"{seconds:.3f}",
         "loss": f"{totals['loss'] / n:.6g}",
         "train_psnr": f"{mse_to_psnr(totals['mse'] / n):.3f}",
-        "heldout_psnr": "" if heldout is None else f"{heldout:.3f}",
+        "heldout_psnr": f"{scores['psnr']:.3f}" if "psnr" in scores else "",
+        "heldout_ssim": f"{scores['ssim']:.4f}" if "ssim" in scores else "",
         "lr": f"{lr:.4g}",
         "samples_per_ray": f"{totals['samples'] / n:.2f}",
         "occupied": f"{occupied:.4f}",
@@ -328,13 +353,28 @@ def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
     }
 
 
+def warm_up(model: RadianceModel, data: TrainData, optimizer, device) -> None:
+    """A forward and backward pass on a few rays before the clock starts, so that compiling the
+    CPU kernels (`interp.CpuCompiled`, tens of seconds on a loaded 2-core machine without a
+    warm inductor cache) is not counted as training time. Its own random stream; the
+    gradients are dropped, so a run is the same with or without it."""
+    generator = torch.Generator().manual_seed(0)
+    origins, dirs, _, _, ratio, shutter = sample_batch(data, 64, generator, device)
+    out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=generator)
+    if out.rgb.requires_grad:
+        out.rgb.sum().backward()
+    optimizer.zero_grad()
+    optimizer.discard()
+
+
 def train(
     data: TrainData, space, cfg: TrainConfig, out_dir, evaluate=None, progress=None, resume: bool = True
 ) -> TrainResult:
     """Train (or resume from `out_dir/checkpoint.pt`) and return the model.
 
-    `evaluate(model) -> float` is the held-out PSNR (called every `eval_every_s` training
-    seconds and at the end); `progress(row)` receives each metrics row (for a progress bar).
+    `evaluate(model)` gives the held-out scores, {"psnr": dB} and optionally "ssim" (or the PSNR
+    alone, a float), called every `eval_every_s` training seconds and at the end; `progress(row)`
+    receives each metrics row (for a progress bar).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -387,10 +427,12 @@ def train(
         nonlocal heldout
         if evaluate is not None:
             model.eval()
-            heldout = float(evaluate(model))
+            scores = evaluate(model)
+            heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
         return heldout
 
+    warm_up(model, data, optimizer, cfg.device)
     with StopRequest() as stop:
         while progress_fraction(cfg, step, seconds) < 1.0:
             t0 = time.perf_counter()
@@ -410,16 +452,16 @@ def train(
             if regulariser is not None and cfg.regulariser_weight > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
             loss = loss + grid_penalty(cfg, model.field, generator)
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad()
             loss.backward()
-            params = [q for g in optimizer.param_groups for q in g["params"]]
-            if torch.isfinite(loss) and clip_gradients(params, cfg.clip_value, cfg.clip_norm):
+            if torch.isfinite(loss) and clip_gradients(optimizer.gradients(), cfg.clip_value, cfg.clip_norm):
                 optimizer.step()
                 totals["loss"] += float(loss.detach())
                 totals["mse"] += float(losses.masked_mean((out.rgb.detach() - target).square(), mask))
                 totals["samples"] += float((out.w > 0).sum()) / len(origins)
                 totals["count"] += 1
             else:
+                optimizer.discard()
                 skipped += 1
             step += 1
             seconds += time.perf_counter() - t0
@@ -438,4 +480,5 @@ def train(
                 last_ckpt = seconds
             if stop.requested:
                 raise KeyboardInterrupt
-    return TrainResult(model, step, seconds, skipped, heldout, ckpt_path)
+    scores = heldout or {}
+    return TrainResult(model, step, seconds, skipped, scores.get("psnr"), scores.get("ssim"), ckpt_path)

@@ -10,6 +10,7 @@ import pytest
 import torch
 from conftest import BRACKETED, make_scene
 
+from nerf import trainer as trainer_module
 from nerf.trainer import METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at, train
 from rawtool.stages import bounds, ingest, poses
 from rawtool.stages import train as train_stage
@@ -71,7 +72,15 @@ def read_metrics(path):
         return list(csv.DictReader(f))
 
 
-def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path):
+@pytest.fixture(params=["dense", "row-sparse"])
+def optimiser(request, monkeypatch):
+    """Both kinds of table updates: dense Adam, and row-sparse Adam (`nerf.optim`) on every table."""
+    if request.param == "row-sparse":
+        monkeypatch.setattr(trainer_module, "SPARSE_TABLE_ROWS", 0)
+    return request.param
+
+
+def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path, optimiser):
     straight = train(small_scene.data, small_scene.space, SMALL, tmp_path / "straight")
 
     def interrupt(row):
@@ -92,7 +101,7 @@ def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path):
     assert tuple(rows[0]) == METRIC_COLUMNS
 
 
-def test_nan_targets_are_skipped_and_counted(small_scene, tmp_path):
+def test_nan_targets_are_skipped_and_counted(small_scene, tmp_path, optimiser):
     targets = small_scene.data.targets.clone()
     targets[0] = float("nan")  # every batch draws from image 0
     data = replace(small_scene.data, targets=targets)

@@ -33,35 +33,47 @@ def splat_eager(grad, weight, index, rows: int):
     return torch.zeros(rows, c, dtype=grad.dtype, device=grad.device).index_add_(0, index.reshape(-1), values)
 
 
-class _Splat:
-    """`splat_eager` compiled by TorchInductor on CPU (a fused multiply-scatter loop, 13× faster
-    than eager there), falling back to eager when compilation is unavailable or disabled
-    (`NERF_COMPILE=0`). Compiled once per process, for any N and table size."""
+def splat_into_eager(buffer, grad, weight, index) -> None:
+    """`splat_eager` added into an existing (rows, C) `buffer` in place (no zero-filled table)."""
+    values = (grad[:, None, :] * weight[..., None]).reshape(-1, grad.shape[1])
+    buffer.index_add_(0, index.reshape(-1), values)
 
-    def __init__(self):
-        self.compiled = None
+
+class CpuCompiled:
+    """`fn` compiled by TorchInductor when its first argument is a CPU tensor (fused loops;
+    dynamic shapes, compiled once per process); eager on other devices, and when compilation is
+    unavailable (no C++ compiler) or disabled (`NERF_COMPILE=0`)."""
+
+    def __init__(self, fn):
+        self.fn, self.compiled = fn, None
         self.enabled = os.environ.get("NERF_COMPILE", "1") != "0"
 
-    def __call__(self, grad, weight, index, rows: int):
-        if not (self.enabled and grad.device.type == "cpu"):
-            return splat_eager(grad, weight, index, rows)
+    def __call__(self, *args):
+        if not (self.enabled and args[0].device.type == "cpu"):
+            return self.fn(*args)
         if self.compiled is None:
-            self.compiled = torch.compile(splat_eager, dynamic=True)
+            self.compiled = torch.compile(self.fn, dynamic=True)
         try:
-            return self.compiled(grad, weight, index, rows)
+            return self.compiled(*args)
         except Exception:  # no C++ compiler, or an unsupported platform: stay correct, lose speed
             self.enabled = False
-            return splat_eager(grad, weight, index, rows)
+            return self.fn(*args)
 
 
-splat = _Splat()
+splat = CpuCompiled(splat_eager)
+splat_into = CpuCompiled(splat_into_eager)
 
 
 class _Interpolate(torch.autograd.Function):
+    """The lookup. A table carrying a `row_grad` sink (`nerf.optim.RowGrad`, installed by
+    `RowSparseAdam`) gets its gradient added into the sink, only on the rows the lookup
+    touched, and none through autograd: the step then costs the rows touched, not the table."""
+
     @staticmethod
     def forward(ctx, table, index, weight):
         ctx.save_for_backward(index, weight)
         ctx.rows = table.shape[0]
+        ctx.sink = getattr(table, "row_grad", None)
         n, k = index.shape
         if table.device.type == "cpu" and n:
             crow = torch.arange(0, n * k + 1, k, device=table.device)
@@ -76,12 +88,20 @@ class _Interpolate(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         index, weight = ctx.saved_tensors
+        if ctx.sink is not None:
+            ctx.sink.add(grad.contiguous(), weight, index)
+            return None, None, None
         return splat(grad.contiguous(), weight, index, ctx.rows), None, None
 
 
 def interpolate(table, index, weight):
     """Σ_k weight[:, k] · table[index[:, k]]: (M, C), (N, K), (N, K) → (N, C)."""
     return _Interpolate.apply(table, index, weight)
+
+
+def gather_rows(table, rows):
+    """table[rows] (R, C) through `interpolate`, so that a row-sparse table's gradient stays sparse."""
+    return interpolate(table, rows[:, None], torch.ones(len(rows), 1, dtype=table.dtype, device=table.device))
 
 
 def axis_weights(x, n):
