@@ -135,8 +135,10 @@ def align_srgb(pred_srgb: np.ndarray, truth_srgb: np.ndarray) -> np.ndarray:
     return np.clip(affine_align(pred_srgb, truth_srgb), 0, 1)
 
 
-def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarray | None, p: float = 97.0) -> float:
-    """Affine-aligned sRGB PSNR of a render against its ground truth.
+def aligned_srgb(
+    pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarray | None, p: float = 97.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A render and its ground truth as the display images that are compared (H×W×3 sRGB).
 
     Raw renders (`raw_to_rgb` given: H×W×3 camera RGB) are aligned per colour channel in the
     raw domain (eqs. 29-30, fitted where the truth is in the display range), then both go
@@ -145,9 +147,12 @@ def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarra
     sRGB truth.
     """
     if raw_to_rgb is None:
-        return psnr(align_srgb(pred, truth), truth)
+        return align_srgb(pred, truth), np.asarray(truth, np.float32)
     white = truth_white(truth, raw_to_rgb, None, p)
     fit = in_display_range(truth, raw_to_rgb, white)
-    return psnr(
-        raw_to_display(align_raw(pred, truth, fit=fit), raw_to_rgb, white), raw_to_display(truth, raw_to_rgb, white)
-    )
+    return raw_to_display(align_raw(pred, truth, fit=fit), raw_to_rgb, white), raw_to_display(truth, raw_to_rgb, white)
+
+
+def aligned_srgb_psnr(pred: np.ndarray, truth: np.ndarray, raw_to_rgb: np.ndarray | None, p: float = 97.0) -> float:
+    """Affine-aligned sRGB PSNR of a render against its ground truth (see `aligned_srgb`)."""
+    return psnr(*aligned_srgb(pred, truth, raw_to_rgb, p))

@@ -60,6 +60,10 @@ def interval(default: float, between: str, flag: str):
     return option(default, f"Training seconds between {between}.", min=0, min_open=True, flags=(flag,))
 
 
+# Pixels per held-out view scored during training (larger views are scored at 1/k size, `eval_factor`).
+EVAL_PIXELS = 65536
+
+
 @dataclass
 class TrainOptions(Options):
     """Options of `rawtool train`: the training run's main settings (defaults from the nerf
@@ -105,6 +109,12 @@ class TrainOptions(Options):
     holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
     border: int = option(4, "Pixels left out of the loss at each image border.", min=0)
     eval_views: int = option(3, "Held-out views scored during training (the first N).", min=1)
+    eval_pixels: int = option(
+        EVAL_PIXELS,
+        "Held-out views are scored during training at 1/k size with at most this many pixels "
+        "(k×k block means of the references; 0: full size, as `rawtool eval`).",
+        min=0,
+    )
     trainer: dict = option(
         {},
         "Any other nerf TrainConfig field, e.g. samples_per_ray=64 (repeatable; Python literals).",
@@ -210,10 +220,6 @@ def holdout_reason(opts: TrainOptions) -> str:
     return "named views" if opts.holdout else f"every {opts.holdout_every}th view"
 
 
-# Pixels per held-out view scored during training (larger views are scored at 1/k size).
-EVAL_PIXELS = 65536
-
-
 def eval_factor(width: int, height: int, pixels: int = EVAL_PIXELS) -> int:
     """The smallest integer k with (width/k)·(height/k) ≤ `pixels`."""
     k = max(1, math.ceil(math.sqrt(width * height / pixels)))
@@ -270,7 +276,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from nerf.losses import training_mask
     from nerf.rays import contracted_space_for, ndc_space_for
     from nerf.views import render_view, resize_cameras
-    from rawtool.raw.align import aligned_srgb_psnr
+    from rawtool.raw.align import aligned_srgb, psnr, ssim
     from rawtool.raw.cfa import demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
     from rawtool.stages.ingest import IngestOutput
@@ -315,7 +321,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
 
     # Held-out views are scored during training at 1/k size (k×k block means of the references,
     # one ray per block centre): a few 12 MP renders every 30 s would cost more than the training.
-    k = eval_factor(w, h)
+    k = eval_factor(w, h, opts.eval_pixels or w * h)
     small = resize_cameras(
         type(cameras)(cameras.c2w, cameras.intrinsics, cameras.distortion, w // k * k, h // k * k), w // k, h // k
     )
@@ -326,7 +332,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         i: block_mean((stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy(), k) for i in truths
     }
 
-    def evaluate(model) -> float:
+    def evaluate(model) -> dict:
         scores = []
         for i, truth in truths.items():
             reference = truth if truth is not None else noisy_rgb[i]
@@ -338,15 +344,16 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
                 shutter=shutter[i] if data.shutter is not None else None,
             )
             if raw_mode:
-                scores.append(aligned_srgb_psnr(pred, reference, raw_to_rgb))
+                pair = aligned_srgb(pred, reference, raw_to_rgb)
             else:
                 display, _ = tonemap(reference @ raw_to_rgb.T.astype(np.float32) / float(ratio[i]))
-                scores.append(aligned_srgb_psnr(pred, display.numpy(), None))
-        return float(np.mean(scores))
+                pair = aligned_srgb(pred, display.numpy(), None)
+            scores.append((psnr(*pair), ssim(*pair)))
+        return {"psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores]))}
 
     ingested = IngestOutput.read(scene)
     snr = signal_to_noise(stack[train_idx], ingested.noise_profile)
-    noisy = [aligned_srgb_psnr(noisy_rgb[i], t, raw_to_rgb) for i, t in truths.items() if t is not None]
+    noisy = [psnr(*aligned_srgb(noisy_rgb[i], t, raw_to_rgb)) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
         space,
@@ -416,6 +423,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
                 "steps": result.step,
                 "train_seconds": round(result.wall_s, 1),
                 "heldout_psnr": result.heldout_psnr,
+                "heldout_ssim": result.heldout_ssim,
                 "noisy_input_psnr": p.noisy_psnr,
                 "skipped_steps": result.skipped_steps,
                 "train_views": len(p.train),
