@@ -1,6 +1,7 @@
 # rawtool pipelines. From the repository root: `make -C pipelines demo` or `make -C pipelines test`.
 #
-# `setup` makes a local virtual environment (.venv) from the project's own files. It is made
+# `setup` makes a local virtual environment (.venv) from the project's own files, with the
+# optional Ray (the tests run `rawtool batch --executor ray` on a local cluster). It is made
 # with --system-site-packages so that a torch you already have (a CUDA build, say) is kept;
 # only when no torch imports does it install the CPU build $(TORCH).
 
@@ -15,12 +16,14 @@ DEMO   := $(SCENES)/demo
 DARK   := $(SCENES)/dark
 TRAIN_BUDGET ?= 170
 
-.PHONY: setup demo dark test bench clean-demo
+BATCH_ARGS ?=
+
+.PHONY: setup demo dark batch test bench clean-demo
 
 $(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
 	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install $(TORCH_PIP_ARGS) "$(TORCH)"
-	$(PY) -m pip install -e "$(ROOT)[dev,video]"
+	$(PY) -m pip install -e "$(ROOT)[dev,video,ray]"
 	touch $@
 
 setup: $(VENV)/.installed
@@ -55,6 +58,12 @@ dark: setup
 	$(RAWTOOL) report $(DARK)
 	$(RAWTOOL) report $(DARK) --mode ldr
 	$(RAWTOOL) status $(DARK)
+
+## Every scene folder under $(SCENES) (those holding raw/ or images/): what is not done yet, on
+## a local process pool; BATCH_ARGS: more `rawtool batch` options (e.g. --jobs 2 --executor ray
+## --train.time-budget 300).
+batch: setup
+	$(RAWTOOL) batch $(SCENES) $(BATCH_ARGS)
 
 ## The test suite (CI runs exactly this).
 test: setup

@@ -150,8 +150,11 @@ class Stage:
     write no stage folder, a JSON-able dict); `describe(result)` prints it for people (default:
     the manifest's decisions and figures). `inputs(scene)` are the files it fingerprints,
     `upstream` the stages whose staleness it inherits; `argument` the positional argument (a
-    scene folder by default). A stage that writes a folder `SCENE/NAME/` is listed in
-    `rawtool.stages.PIPELINE`.
+    scene folder by default; with `many`, one or more paths, handed to `run` as a tuple).
+    `passes` names commands whose options this one takes too, as `--COMMAND.OPTION` (left out
+    of `--help`): `run` finds them in its options' `passed` field, command → options object.
+    `exit_code(result)` is the command's exit status (default 0). A stage that writes a folder
+    `SCENE/NAME/` is listed in `rawtool.stages.PIPELINE`.
     """
 
     name: str
@@ -164,6 +167,16 @@ class Stage:
     argument: str = "scene"
     progress: bool = True  # `run` takes `progress` (progress bars, which --quiet turns off)
     describe: Callable[[dict], None] | None = None
+    many: bool = False
+    passes: tuple[str, ...] = ()
+    exit_code: Callable[[dict], int] = lambda result: 0
+
+    def call(self, target, options, progress: bool = False):
+        """`run` on `target` (a path; a scene folder becomes a `Scene`) with `options`."""
+        from rawtool.scene import Scene
+
+        where = Scene(target) if self.argument == "scene" else target
+        return self.run(where, options, progress=progress) if self.progress else self.run(where, options)
 
     def command_for(self, root) -> str:
         """The command line that makes this stage for the scene at `root`."""
@@ -198,19 +211,20 @@ def _click_type(base, spec: Spec):
     )
 
 
-def click_option(f: dataclasses.Field, spec: Spec, kind) -> click.Option:
-    """The click option of a declared field (type, repetition, default and help from the declaration)."""
+def click_option(f: dataclasses.Field, spec: Spec, kind, prefix: str = "") -> click.Option:
+    """The click option of a declared field (type, repetition, default and help from the
+    declaration); with a `prefix` (a command's name), the hidden `--PREFIX.OPTION` that another
+    command passes on (see `Stage.passes`), its value under `PREFIX__FIELD`."""
     kind = _strip_none(kind)
     origin, args = typing.get_origin(kind), typing.get_args(kind)
     decls = list(spec.flags) or [flag_name(f, spec)]
     default = f.default if f.default is not dataclasses.MISSING else None
-    kw: dict = {"help": spec.help, "metavar": spec.metavar}
+    kw: dict = {"help": spec.help, "metavar": spec.metavar, "hidden": bool(prefix)}
     if kind is bool:
         if "/" not in decls[-1] and default is not False:
             decls[-1] = f"{decls[-1]}/--no-{decls[-1][2:]}"
         kw.update(is_flag=True, default=default, show_default=default is not None)
-        return click.Option([*decls, f.name], **kw)
-    if _repeatable(kind) or spec.parse is not None:
+    elif _repeatable(kind) or spec.parse is not None:
         item = args[0] if args else str
         kw.update(multiple=True, type=_click_type(item, spec))
         if default:
@@ -221,6 +235,9 @@ def click_option(f: dataclasses.Field, spec: Spec, kind) -> click.Option:
         kw.update(type=_click_type(kind, spec), default=default, show_default=default is not None)
         if spec.choices is not None and isinstance(spec.choices[0], int):
             kw["default"] = None if default is None else str(default)
+    if prefix:
+        decls = ["/".join(f"--{prefix}.{d[2:]}" for d in decl.split("/")) for decl in decls if decl.startswith("--")]
+        return click.Option([*decls, f"{prefix}__{f.name}"], **kw)
     return click.Option([*decls, f.name], **kw)
 
 
@@ -238,6 +255,18 @@ def options_from_cli(cls, values: dict):
             v = int(v)
         kwargs[f.name] = v
     return cls(**kwargs)
+
+
+def passed_from_cli(stage: Stage, values: dict) -> dict:
+    """command → its options object, of the `--COMMAND.OPTION` values a command passes on
+    (`Stage.passes`); removes them from `values`."""
+    from rawtool.stages import declaration
+
+    passed = {}
+    for name in stage.passes:
+        mine = {k.split("__", 1)[1]: values.pop(k) for k in list(values) if k.startswith(f"{name}__")}
+        passed[name] = options_from_cli(declaration(name).options, mine)
+    return passed
 
 
 def summarise(manifest: dict) -> None:
@@ -265,24 +294,33 @@ def command(stage: Stage) -> click.Command:
     options, runs the stage on the scene and prints the result."""
 
     def callback(**values):
-        from rawtool.scene import Scene
-
         as_json, quiet = values.pop("as_json"), values.pop("quiet")
         target = values.pop(stage.argument)
+        passed = passed_from_cli(stage, values)
         opts = options_from_cli(stage.options, values)
-        where = Scene(target) if stage.argument == "scene" else target
-        result = (
-            stage.run(where, opts, progress=not quiet and not as_json) if stage.progress else stage.run(where, opts)
-        )
+        if passed:
+            opts = dataclasses.replace(opts, passed=passed)
+        result = stage.call(target, opts, progress=not quiet and not as_json)
+        if result is None:  # a process that reports nothing (a training rank other than 0)
+            return
         if as_json:
             click.echo(json.dumps(result, indent=2))
         else:
             (stage.describe or summarise)(result)
+        code = stage.exit_code(result)
+        if code:
+            raise click.exceptions.Exit(code)
 
+    path = click.Path(file_okay=stage.argument != "scene", path_type=Path)
     params: list[click.Parameter] = [
-        click.Argument([stage.argument], type=click.Path(file_okay=stage.argument != "scene", path_type=Path))
+        click.Argument([stage.argument], type=path, nargs=-1 if stage.many else 1, required=True)
     ]
     params += [click_option(f, spec, kind) for f, spec, kind in specs(stage.options)]
+    if stage.passes:
+        from rawtool.stages import declaration
+
+        for name in stage.passes:
+            params += [click_option(f, spec, kind, prefix=name) for f, spec, kind in specs(declaration(name).options)]
     params.append(
         click.Option(
             ["--json", "as_json"],

@@ -1,5 +1,6 @@
-"""Commands import only what they need: the declarations, `status`, `--help` and the raw stages
-(ingest, poses, bounds) never import torch (1.7 s of start-up on this machine)."""
+"""Commands import only what they need: the declarations, `status`, `--help` (of `batch` too,
+which loads every stage's declaration) and the raw stages (ingest, poses, bounds) never import
+torch (1.7 s of start-up on this machine)."""
 
 import json
 import subprocess
@@ -32,3 +33,4 @@ def test_the_raw_stages_and_status_never_import_torch(tmp_path):
     assert not imports_torch("bounds", root)
     assert not imports_torch("status", root)
     assert not imports_torch("train", "--help")
+    assert not imports_torch("batch", "--help")

@@ -22,6 +22,7 @@ MODULES = {
     "eval": "evaluate",
     "defocus": "defocus",
     "status": "status",
+    "batch": "batch",
 }
 PIPELINE = ("synth", "ingest", "poses", "bounds", "train", "train_ldr", "tonemap", "render", "eval", "defocus")
 
