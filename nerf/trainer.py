@@ -16,6 +16,8 @@ Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename)
 `metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
 against its noisy targets, peak 1), heldout_psnr (when `evaluate` ran), lr, samples_per_ray
 (after culling), occupied (fraction of the occupancy grid), skipped_steps (NaN guard).
+Under torchrun the ranks share each batch (`nerf.distributed`; `batch_rays` a multiple of the
+number of ranks) and rank 0 writes the files.
 """
 
 import csv
@@ -29,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from nerf import losses
+from nerf import distributed, losses
 from nerf.config import TrainConfig
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
@@ -211,8 +213,9 @@ def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> torch.optim.Adam:
     return torch.optim.Adam(params, betas=(0.9, 0.99), eps=1e-15, fused=True)
 
 
-def sample_batch(data: TrainData, n: int, generator, device):
-    """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure."""
+def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, int] = (0, 1)):
+    """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure; with
+    `shard` (rank, world), that rank's n / world of them (every rank draws the same n)."""
     cams = data.cameras
     total = len(cams) * cams.height * cams.width
     mask = None if data.mask is None else data.mask.expand(len(cams), cams.height, cams.width).reshape(-1)
@@ -220,7 +223,8 @@ def sample_batch(data: TrainData, n: int, generator, device):
     while len(chosen) < n:
         draw = torch.randint(0, total, (2 * n,), generator=generator)
         chosen = torch.cat([chosen, draw if mask is None else draw[mask[draw]]])
-    flat = chosen[:n]
+    rank, world = shard
+    flat = chosen[rank * n // world : (rank + 1) * n // world]
     image, u, v = pixel_centres(cams, flat)
     origins, dirs = pixel_rays(cams, image, u, v)
     if data.targets.dim() == 3:
@@ -340,6 +344,8 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / CHECKPOINT
     generator = torch.Generator().manual_seed(cfg.seed)
+    rank, world = distributed.rank_and_world()
+    jitter = generator if world == 1 else torch.Generator()  # each rank's own sample jitter
     state = torch.load(ckpt_path, weights_only=False) if resume and ckpt_path.exists() else None
     if state is not None:
         model = build_model(cfg, space, data.n_shutters, data.reference_shutter, state["resolution"])
@@ -363,6 +369,8 @@ def train(
     last_eval = last_ckpt = seconds
 
     def checkpoint():
+        if rank > 0:
+            return
         save_checkpoint(
             ckpt_path,
             {
@@ -385,7 +393,7 @@ def train(
 
     def run_evaluation():
         nonlocal heldout
-        if evaluate is not None:
+        if evaluate is not None and rank == 0:
             model.eval()
             heldout = float(evaluate(model))
             model.train()
@@ -404,8 +412,12 @@ def train(
             lr_factor = learning_rate_factor(cfg, step, p)
             for group in optimizer.param_groups:
                 group["lr"] = group["base_lr"] * lr_factor
-            origins, dirs, target, mask, ratio, shutter = sample_batch(data, cfg.batch_rays, generator, cfg.device)
-            out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=generator)
+            origins, dirs, target, mask, ratio, shutter = sample_batch(
+                data, cfg.batch_rays, generator, cfg.device, (rank, world)
+            )
+            if world > 1:
+                jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
+            out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
             loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
             if regulariser is not None and cfg.regulariser_weight > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
@@ -413,29 +425,42 @@ def train(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             params = [q for g in optimizer.param_groups for q in g["params"]]
-            if torch.isfinite(loss) and clip_gradients(params, cfg.clip_value, cfg.clip_norm):
+            figures = (
+                float(loss.detach()),
+                float(losses.masked_mean((out.rgb.detach() - target).square(), mask)),
+                float((out.w > 0).sum()) / len(origins),
+                float(stop.requested),
+            )
+            if world > 1:  # the whole batch's gradients and figures, and a Ctrl-C on any rank, on every rank
+                figures = distributed.average(params, figures)
+            loss_value, mse, samples, stopping = figures
+            if math.isfinite(loss_value) and clip_gradients(params, cfg.clip_value, cfg.clip_norm):
                 optimizer.step()
-                totals["loss"] += float(loss.detach())
-                totals["mse"] += float(losses.masked_mean((out.rgb.detach() - target).square(), mask))
-                totals["samples"] += float((out.w > 0).sum()) / len(origins)
+                totals["loss"] += loss_value
+                totals["mse"] += mse
+                totals["samples"] += samples
                 totals["count"] += 1
             else:
                 skipped += 1
             step += 1
             seconds += time.perf_counter() - t0
+            if world > 1:
+                seconds = distributed.from_rank0(seconds)
             finished = progress_fraction(cfg, step, seconds) >= 1.0
             evaluated = None
             if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= cfg.eval_every_s):
                 evaluated, last_eval = run_evaluation(), seconds
             if step % cfg.log_every == 0 or finished or evaluated is not None:
                 row = format_row(step, seconds, totals, evaluated, optimizer.param_groups[0]["lr"], skipped, occupied)
-                log.append(row)
+                if rank == 0:
+                    log.append(row)
                 totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
                 if progress is not None:
                     progress(row)
-            if finished or stop.requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
+            requested = stop.requested if world == 1 else stopping > 0
+            if finished or requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = seconds
-            if stop.requested:
+            if requested:
                 raise KeyboardInterrupt
     return TrainResult(model, step, seconds, skipped, heldout, ckpt_path)

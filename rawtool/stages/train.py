@@ -8,6 +8,11 @@ when pixels saturated. Held-out PSNR is affine-aligned sRGB PSNR against the cle
 truth when the scene has one (synthetic scenes), else against the noisy held-out frames.
 `prepare` builds the training data for this stage, for the benchmarks and for the tests: one
 data path. torch and nerf are imported where used, so that the declaration loads fast.
+
+Data-parallel training (`nerf.distributed`): under torchrun (`torchrun --nproc-per-node N -m
+rawtool train SCENE`, across machines with a shared scene folder) every rank prepares the data
+and trains; rank 0 alone writes the stage folder, and tells the others where its checkpoint
+is. `--nproc N` starts the N ranks on this machine with torchrun's own launcher.
 """
 
 from __future__ import annotations
@@ -105,6 +110,12 @@ class TrainOptions(Options):
     holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
     border: int = option(4, "Pixels left out of the loss at each image border.", min=0)
     eval_views: int = option(3, "Held-out views scored during training (the first N).", min=1)
+    nproc: int = option(
+        1,
+        "Processes training together on this machine (DDP: each renders 1/N of every batch; one per GPU "
+        "with --device cuda), as `torchrun --nproc-per-node N -m rawtool train` would start them.",
+        min=1,
+    )
     trainer: dict = option(
         {},
         "Any other nerf TrainConfig field, e.g. samples_per_ray=64 (repeatable; Python literals).",
@@ -208,6 +219,13 @@ def field_reason(
 
 def holdout_reason(opts: TrainOptions) -> str:
     return "named views" if opts.holdout else f"every {opts.holdout_every}th view"
+
+
+def ranks_reason(world: int, device: str) -> str:
+    if world == 1:
+        return "one process"
+    backend = "NCCL" if device == "cuda" else "gloo"
+    return f"{world} ranks ({backend}): each renders 1/{world} of every batch, gradients averaged (one process's step)"
 
 
 # Pixels per held-out view scored during training (larger views are scored at 1/k size).
@@ -367,19 +385,39 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     )
 
 
-def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
+def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict | None:
     """Train RawNeRF on SCENE (resumes an interrupted run); metrics.csv and checkpoints in
     SCENE/train/ (SCENE/train_ldr/ with --mode ldr)."""
-    from nerf import trainer
+    from nerf import distributed
     from rawtool.stages.views import check_device
 
     check_device(opts.device)
+    world = distributed.world_size(opts.nproc)
+    if opts.batch_rays % world:
+        raise RawtoolError(f"--batch-rays {opts.batch_rays}: not a multiple of the {world} ranks (equal shares)")
+    if world > 1 and not distributed.launched():
+        return launch(scene, opts, progress)
+    with distributed.joined(opts.device) as (rank, world):
+        return train_rank(scene, opts, progress and rank == 0, rank, world)
+
+
+def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, world: int) -> dict | None:
+    """This rank's part of `run`: rank 0 writes the stage (and returns its manifest), the
+    others train beside it (and return None)."""
+    from nerf import distributed, trainer
+
     p = prepare(scene, opts)
     data, cfg = p.data, p.config
+    if rank > 0:
+        trainer.train(data, p.space, cfg, distributed.share(None))
+        return None
     config = {**opts.config(), "train_config": json.loads(json.dumps(asdict(cfg)))}
     upstream = STAGE.inputs(scene)
-    run_key = json.dumps({"config": config, "inputs": [fingerprint(f)["sha256"] for f in upstream]}, sort_keys=True)
+    same_run = {k: v for k, v in config.items() if k != "nproc"}  # a run resumes on any number of processes
+    run_key = json.dumps({"config": same_run, "inputs": [fingerprint(f)["sha256"] for f in upstream]}, sort_keys=True)
     with StageWriter(scene, stage_name(opts.mode), config, resume_key=run_key) as wr:
+        if world > 1:
+            distributed.share(str(wr.dir()))
         wr.record_inputs(upstream)
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
         wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
@@ -395,6 +433,7 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
             field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight),
         )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
+        wr.decide("ranks", world, ranks_reason(world, opts.device))
         width, height = data.cameras.width, data.cameras.height
         wr.decide("heldout_size", list(p.eval_size), eval_size_reason(p.eval_size, width, height))
         wr.decide(
@@ -427,6 +466,52 @@ def run(scene: Scene, opts: TrainOptions, progress: bool = True) -> dict:
         return wr.commit(
             TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr, p.against)
         )
+
+
+def launch(scene: Scene, opts: TrainOptions, progress: bool) -> dict:
+    """`run` on `opts.nproc` ranks on this machine, started by torch's elastic launcher (what
+    torchrun runs; rendezvous on 127.0.0.1); rank 0's manifest."""
+    import uuid
+
+    import torch
+    from torch.distributed.elastic.multiprocessing.api import SignalException
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+
+    if opts.device == "cuda" and torch.cuda.device_count() < opts.nproc:
+        gpus = torch.cuda.device_count()
+        raise RawtoolError(f"--nproc {opts.nproc}: this machine has {gpus} GPU(s), one per process")
+    config = LaunchConfig(
+        min_nodes=1,
+        max_nodes=1,
+        nproc_per_node=opts.nproc,
+        run_id=str(uuid.uuid4()),
+        rdzv_backend="c10d",
+        rdzv_endpoint="127.0.0.1:0",
+        max_restarts=0,
+    )
+    try:
+        result = elastic_launch(config, rank_main)(str(scene.root), opts, progress)[0]
+    except SignalException as e:  # Ctrl-C: the launcher passed it on to the ranks, which checkpointed
+        raise KeyboardInterrupt from e
+    if isinstance(result, str):
+        raise RawtoolError(result)
+    return result
+
+
+def rank_main(root: str, opts: TrainOptions, progress: bool):
+    """One rank started by `launch`: `run` on its share of the CPU threads. An expected failure
+    comes back as its message, for the launcher to say in one line (such failures come before
+    any collective, on every rank alike; anything else stops the other ranks too)."""
+    import os
+
+    import torch
+
+    if opts.device == "cpu":
+        torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // int(os.environ["LOCAL_WORLD_SIZE"])))
+    try:
+        return run(Scene(root), opts, progress)
+    except RawtoolError as e:
+        return e.message
 
 
 class _Bar:
