@@ -316,11 +316,10 @@ def command(stage: Stage) -> click.Command:
         click.Argument([stage.argument], type=path, nargs=-1 if stage.many else 1, required=True)
     ]
     params += [click_option(f, spec, kind) for f, spec, kind in specs(stage.options)]
-    if stage.passes:
+    for name in stage.passes:
         from rawtool.stages import declaration
 
-        for name in stage.passes:
-            params += [click_option(f, spec, kind, prefix=name) for f, spec, kind in specs(declaration(name).options)]
+        params += [click_option(f, spec, kind, prefix=name) for f, spec, kind in specs(declaration(name).options)]
     params.append(
         click.Option(
             ["--json", "as_json"],

@@ -129,6 +129,7 @@ def run_local(chains: list[Chain], jobs: int, threads: int) -> Iterator[tuple[in
         try:
             running[pool.submit(*args)] = (i, k)
         except BrokenProcessPool:  # a worker died (a crash in native code): go on with a new pool
+            pool.shutdown(wait=False)
             pool = ProcessPoolExecutor(jobs, mp_context=context)
             running[pool.submit(*args)] = (i, k)
 
@@ -157,12 +158,25 @@ def gpus_for(options) -> float:
     return getattr(options, "nproc", 1) if getattr(options, "device", None) == "cuda" else 0
 
 
+def check_address(address: str) -> None:
+    """A one-line error unless something listens at HOST:PORT (Ray itself would retry for minutes)."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except (OSError, ValueError) as e:
+        raise RawtoolError(f"--ray-address {address}: no Ray cluster answers there ({e})") from None
+
+
 def run_on_ray(chains: list[Chain], address: str | None, cpus: int) -> Iterator[tuple[int, int, Outcome]]:
     """The chains as Ray task graphs (each task depends on the scene's previous one) on the
     cluster at `address` (None: a local Ray for this batch; an initialised Ray is used as it
     is), asking `cpus` CPUs per task and `gpus_for` its options."""
     if address is None:  # the local Ray's servers on 127.0.0.1 only (read when ray is imported)
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    elif address != "auto":
+        check_address(address)
     try:
         import ray
     except ImportError:
@@ -182,13 +196,18 @@ def run_on_ray(chains: list[Chain], address: str | None, cpus: int) -> Iterator[
                 )
                 refs[previous] = (i, k)
         pending = list(refs)
-        while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            try:
-                outcome = ray.get(ready[0])
-            except ray.exceptions.RayError as e:
-                outcome = crashed(e)
-            yield *refs[ready[0]], outcome
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                try:
+                    outcome = ray.get(ready[0])
+                except ray.exceptions.RayError as e:
+                    outcome = crashed(e)
+                yield *refs[ready[0]], outcome
+        except BaseException:  # Ctrl-C: the cluster drops what this batch has not finished
+            for ref in pending:
+                ray.cancel(ref)
+            raise
     finally:
         if owner:
             ray.shutdown()

@@ -118,6 +118,8 @@ def test_batch_usage_errors_are_one_line(tmp_path, scenes):
     assert_one_line_error(run_cli("batch", scenes, "--stages", "ingest,synth"), "--stages synth")
     assert_one_line_error(run_cli("batch", scenes, "--train.steps", "0"), "--train.steps")
     assert_one_line_error(run_cli("batch", scenes, "--train.set", "nonsense=1"), "--set nonsense")
+    nobody = ("--ray-address", "127.0.0.1:1")
+    assert_one_line_error(run_cli("batch", scenes, "--executor", "ray", *nobody), "127.0.0.1:1: no Ray cluster")
 
 
 def descendants() -> set[int]:

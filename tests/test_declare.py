@@ -161,6 +161,35 @@ def test_the_stage_table_comes_from_the_declarations():
     assert all(declaration(name).name == name for name in MODULES)  # the table names each module's own stage
 
 
+def test_a_commands_passed_options_parse_as_the_stages_own():
+    """`rawtool batch … --STAGE.OPTION`: the stage's options object, as `rawtool STAGE` makes it."""
+    from rawtool.declare import passed_from_cli
+
+    def parsed(name, args):
+        stage = declaration(name)
+        values = dict(command(stage).make_context(name, ["S", *args]).params)
+        values = {k: v for k, v in values.items() if k not in ("as_json", "quiet", stage.argument)}
+        return stage, values
+
+    batch, values = parsed(
+        "batch",
+        ["--train.steps", "5", "--train.set", "samples_per_ray=16", "--bounds.tighten", "--ingest.bin"]
+        + ["--render.path", "test", "--render.path", "spiral", "--stages", "bounds,train", "--stages", "render"],
+    )
+    passed = passed_from_cli(batch, values)
+    assert options_from_cli(batch.options, values).stages == ("bounds", "train", "render")
+    for name, args in (
+        ("train", ["--steps", "5", "--set", "samples_per_ray=16"]),
+        ("bounds", ["--tighten"]),
+        ("ingest", ["--bin"]),
+        ("render", ["--path", "test", "--path", "spiral"]),
+        ("eval", []),
+    ):
+        stage, own = parsed(name, args)
+        assert passed[name] == options_from_cli(stage.options, own), name
+    assert passed["train"].steps == 5 and passed["bounds"].tighten and passed["ingest"].bin2x2
+
+
 def test_usage_errors_are_one_line(tmp_path):
     assert_one_line_error(run_cli("train", tmp_path, "--mode", "hdr"), "--mode")
     assert_one_line_error(run_cli("render", tmp_path, "--no-such-option"), "--no-such-option")
