@@ -84,12 +84,13 @@ def test_local_batch_runs_the_good_scenes_reports_the_broken_one_and_skips_on_re
     assert_rerun_skips(again.stdout, scenes)
 
 
-def test_a_stale_stage_reruns_and_what_depends_on_it_too(scenes):
+def test_a_stale_stage_reruns_and_the_stages_still_done_are_skipped(scenes):
     good = scenes / "good1"
-    assert run_cli("batch", good, "--stages", "ingest,bounds,poses").exit_code == 0
+    assert run_cli("batch", good, "--stages", "ingest,poses,bounds").exit_code == 0
     view0, view1 = good / "raw" / "view_000.dng", good / "raw" / "view_001.dng"
     view0.write_bytes(view1.read_bytes())  # another picture: ingest is stale; poses read the JPEGs
-    result = json.loads(run_cli("batch", good, "--stages", "ingest,poses,bounds", "--json").stdout)
+    result = json.loads(run_cli("batch", good, "--stages", "bounds,ingest", "--stages", "poses", "--json").stdout)
+    assert result["stages"] == ["ingest", "poses", "bounds"]  # pipeline order
     row = result["scenes"][str(good)]
     assert [row[s]["state"] for s in ("ingest", "poses", "bounds")] == ["done", "skipped", "skipped"]
     assert row["ingest"]["why"] == ["input raw/view_000.dng changed"]

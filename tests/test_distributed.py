@@ -36,7 +36,7 @@ def batch_gradient(data, space, shard):
     loss = losses.reweighted_l2(model.render_rays(origins, dirs).rgb, target, mask)
     loss.backward()
     params = [p for p in model.parameters() if p.requires_grad]
-    return params, float(loss)
+    return params, float(loss.detach())
 
 
 def rank_main(rank, port, data, space, out):
