@@ -16,6 +16,8 @@ Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename)
 `metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
 against its noisy targets, peak 1), heldout_psnr and heldout_ssim (when `evaluate` ran), lr, samples_per_ray
 (after culling), occupied (fraction of the occupancy grid), skipped_steps (NaN guard).
+Under torchrun the ranks share each batch (`nerf.distributed`; `batch_rays` a multiple of the
+number of ranks) and rank 0 writes the files.
 """
 
 import csv
@@ -29,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from nerf import losses
+from nerf import distributed, losses
 from nerf.config import TrainConfig
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
@@ -211,16 +213,17 @@ def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
 SPARSE_TABLE_ROWS = 4 * 2**20
 
 
-def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> FieldOptimizer:
+def make_optimizer(cfg: TrainConfig, model: RadianceModel, row_sparse: bool = True) -> FieldOptimizer:
     """Adam (β = 0.9, 0.99; ε = 1e-15): row-sparse on the density and colour tables of more than
-    SPARSE_TABLE_ROWS rows, dense on the others, the networks and the exposure gains; each
-    group's `base_lr` is what the schedule scales."""
+    SPARSE_TABLE_ROWS rows (when `row_sparse`: not under torchrun, whose all-reduce averages
+    dense gradients), dense on the others, the networks and the exposure gains; each group's
+    `base_lr` is what the schedule scales."""
     groups = model.field.parameter_groups()
     group = lambda params, lr: {"params": params, "lr": lr, "base_lr": lr}  # noqa: E731
     sparse, dense = [], []
     for key, lr in (("density", cfg.lr_density), ("grid", cfg.lr_grid), ("net", cfg.lr_net)):
         for big in (True, False):
-            params = [q for q in groups[key] if (key != "net" and q.shape[0] > SPARSE_TABLE_ROWS) == big]
+            params = [q for q in groups[key] if (row_sparse and key != "net" and q.shape[0] > SPARSE_TABLE_ROWS) == big]
             if params:
                 (sparse if big else dense).append(group(params, lr))
     if model.exposure is not None:
@@ -228,8 +231,9 @@ def make_optimizer(cfg: TrainConfig, model: RadianceModel) -> FieldOptimizer:
     return FieldOptimizer(sparse, dense)
 
 
-def sample_batch(data: TrainData, n: int, generator, device):
-    """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure."""
+def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, int] = (0, 1)):
+    """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure; with
+    `shard` (rank, world), that rank's n / world of them (every rank draws the same n)."""
     cams = data.cameras
     total = len(cams) * cams.height * cams.width
     mask = None if data.mask is None else data.mask.expand(len(cams), cams.height, cams.width).reshape(-1)
@@ -237,7 +241,8 @@ def sample_batch(data: TrainData, n: int, generator, device):
     while len(chosen) < n:
         draw = torch.randint(0, total, (2 * n,), generator=generator)
         chosen = torch.cat([chosen, draw if mask is None else draw[mask[draw]]])
-    flat = chosen[:n]
+    rank, world = shard
+    flat = chosen[rank * n // world : (rank + 1) * n // world]
     image, u, v = pixel_centres(cams, flat)
     origins, dirs = pixel_rays(cams, image, u, v)
     if data.targets.dim() == 3:
@@ -380,11 +385,13 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / CHECKPOINT
     generator = torch.Generator().manual_seed(cfg.seed)
+    rank, world = distributed.rank_and_world()
+    jitter = generator if world == 1 else torch.Generator()  # each rank's own sample jitter
     state = torch.load(ckpt_path, weights_only=False) if resume and ckpt_path.exists() else None
     if state is not None:
         model = build_model(cfg, space, data.n_shutters, data.reference_shutter, state["resolution"])
         model.load_state_dict(state["model"])
-        optimizer = make_optimizer(cfg, model)
+        optimizer = make_optimizer(cfg, model, row_sparse=world == 1)
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         step, seconds, skipped, totals = state["step"], state["seconds"], state["skipped"], state["totals"]
@@ -394,7 +401,7 @@ def train(
         model = build_model(cfg, space, data.n_shutters, data.reference_shutter, generator=generator)
         activation = "exp" if cfg.mode == "raw" else "sigmoid"
         model.field.head.shift.fill_(colour_shift_for(mean_level(data, generator=generator), activation))
-        optimizer = make_optimizer(cfg, model)
+        optimizer = make_optimizer(cfg, model, row_sparse=world == 1)
         step, seconds, skipped, occupied, heldout = 0, 0.0, 0, 1.0, None
         totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
         log = MetricsLog(out_dir / METRICS, [])
@@ -403,6 +410,8 @@ def train(
     last_eval = last_ckpt = seconds
 
     def checkpoint():
+        if rank > 0:
+            return
         save_checkpoint(
             ckpt_path,
             {
@@ -425,7 +434,7 @@ def train(
 
     def run_evaluation():
         nonlocal heldout
-        if evaluate is not None:
+        if evaluate is not None and rank == 0:
             model.eval()
             scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
@@ -440,45 +449,62 @@ def train(
             target_res = resolution_at(cfg, step)
             if target_res != model.field.resolution:
                 model.field.grow(target_res)
-                optimizer = make_optimizer(cfg, model)
+                optimizer = make_optimizer(cfg, model, row_sparse=world == 1)
             if step >= cfg.occupancy_start and step % cfg.occupancy_every == 0:
                 occupied = model.update_occupancy(generator)
             lr_factor = learning_rate_factor(cfg, step, p)
             for group in optimizer.param_groups:
                 group["lr"] = group["base_lr"] * lr_factor
-            origins, dirs, target, mask, ratio, shutter = sample_batch(data, cfg.batch_rays, generator, cfg.device)
-            out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=generator)
+            origins, dirs, target, mask, ratio, shutter = sample_batch(
+                data, cfg.batch_rays, generator, cfg.device, (rank, world)
+            )
+            if world > 1:
+                jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
+            out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
             loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
             if regulariser is not None and cfg.regulariser_weight > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
             loss = loss + grid_penalty(cfg, model.field, generator)
             optimizer.zero_grad()
             loss.backward()
-            if torch.isfinite(loss) and clip_gradients(optimizer.gradients(), cfg.clip_value, cfg.clip_norm):
+            figures = (
+                float(loss.detach()),
+                float(losses.masked_mean((out.rgb.detach() - target).square(), mask)),
+                float((out.w > 0).sum()) / len(origins),
+                float(stop.requested),
+            )
+            if world > 1:  # the whole batch's gradients and figures, and a Ctrl-C on any rank, on every rank
+                figures = distributed.average([q for g in optimizer.param_groups for q in g["params"]], figures)
+            loss_value, mse, samples, stopping = figures
+            if math.isfinite(loss_value) and clip_gradients(optimizer.gradients(), cfg.clip_value, cfg.clip_norm):
                 optimizer.step()
-                totals["loss"] += float(loss.detach())
-                totals["mse"] += float(losses.masked_mean((out.rgb.detach() - target).square(), mask))
-                totals["samples"] += float((out.w > 0).sum()) / len(origins)
+                totals["loss"] += loss_value
+                totals["mse"] += mse
+                totals["samples"] += samples
                 totals["count"] += 1
             else:
                 optimizer.discard()
                 skipped += 1
             step += 1
             seconds += time.perf_counter() - t0
+            if world > 1:
+                seconds = distributed.from_rank0(seconds)
             finished = progress_fraction(cfg, step, seconds) >= 1.0
             evaluated = None
             if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= cfg.eval_every_s):
                 evaluated, last_eval = run_evaluation(), seconds
             if step % cfg.log_every == 0 or finished or evaluated is not None:
                 row = format_row(step, seconds, totals, evaluated, optimizer.param_groups[0]["lr"], skipped, occupied)
-                log.append(row)
+                if rank == 0:
+                    log.append(row)
                 totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
                 if progress is not None:
                     progress(row)
-            if finished or stop.requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
+            requested = stop.requested if world == 1 else stopping > 0
+            if finished or requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
                 checkpoint()
                 last_ckpt = seconds
-            if stop.requested:
+            if requested:
                 raise KeyboardInterrupt
     scores = heldout or {}
     return TrainResult(model, step, seconds, skipped, scores.get("psnr"), scores.get("ssim"), ckpt_path)
