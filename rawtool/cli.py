@@ -8,12 +8,14 @@ import sys
 import click
 
 from rawtool.declare import command, one_line_usage_error
+from rawtool.diskspace import full_disk_error
 from rawtool.errors import RawtoolError
 
 
 class RawtoolGroup(click.Group):
     """Loads the declarations only when a command runs, and turns expected failures into one
-    line on stderr: usage errors and `RawtoolError` exit 2, Ctrl-C 130."""
+    line on stderr: usage errors, `RawtoolError` and a full disk (or a file-size limit) outside
+    a stage's writer exit 2, Ctrl-C 130."""
 
     def list_commands(self, ctx):
         from rawtool.stages import MODULES
@@ -34,6 +36,12 @@ class RawtoolGroup(click.Group):
         except RawtoolError as e:
             click.echo(f"rawtool: error: {e.message}", err=True)
             sys.exit(e.exit_code)
+        except OSError as e:
+            full = full_disk_error(e, [], 0)
+            if full is None:
+                raise
+            click.echo(f"rawtool: error: {full.message}", err=True)
+            sys.exit(full.exit_code)
         except KeyboardInterrupt:
             click.echo(
                 "rawtool: interrupted; the previous state of the scene is intact "

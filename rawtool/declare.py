@@ -17,6 +17,7 @@ This module imports nothing heavy: `rawtool status` and `--help` load every decl
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import types
@@ -134,12 +135,31 @@ class Record:
         added since)."""
         name = stage or cls.stage
         data = scene.require(name).get("output")
+        path = scene.stage_dir(name) / "manifest.json"
         if data is None or any(f.name not in data for f in dataclasses.fields(cls)):
-            raise RawtoolError(
-                f"{scene.stage_dir(name) / 'manifest.json'}: written by an older rawtool; "
-                f"rerun `rawtool {name.split('_')[0]} {scene.root}`"
-            )
+            raise RawtoolError(f"{path}: written by an older rawtool; rerun `{scene.command_for(name)}`")
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if not _fits(data[f.name], hints[f.name]):
+                value = f"output.{f.name} {data[f.name]!r}"[:80]
+                raise RawtoolError(f"{path}: corrupt manifest ({value}); rerun `{scene.command_for(name)}`")
         return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
+
+
+def _fits(value, kind) -> bool:
+    """A JSON value fits a record field's annotation (int, float, str, bool, list, dict, X | None);
+    an int fits a float, a bool fits only a bool."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    kind = typing.get_origin(kind) or kind
+    if kind is type(None):
+        return value is None
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind)
 
 
 @dataclass(frozen=True)
@@ -155,6 +175,12 @@ class Stage:
     of `--help`): `run` finds them in its options' `passed` field, command → options object.
     `exit_code(result)` is the command's exit status (default 0). A stage that writes a folder
     `SCENE/NAME/` is listed in `rawtool.stages.PIPELINE`.
+
+    `call` runs it under the scene's locks (as the command line and `rawtool batch` do): the
+    folders it writes (`writes(where, options)`, default its own where it has one)
+    exclusively, the folders it reads shared (its `upstream` and `reads`, and theirs in turn)
+    for the whole run, or, with `read_lock` False, for what `run` itself wraps in
+    `Scene.reading` (train: its data, not its hours of training).
     """
 
     name: str
@@ -170,13 +196,39 @@ class Stage:
     many: bool = False
     passes: tuple[str, ...] = ()
     exit_code: Callable[[dict], int] = lambda result: 0
+    writes: Callable | None = None  # (where, options) → the stage folders a run writes
+    reads: tuple[str, ...] = ()  # stage folders read besides `upstream` (`synth` for raw/ and images/)
+    read_lock: bool = True  # `call` holds the read locks for the whole run
 
-    def call(self, target, options, progress: bool = False):
-        """`run` on `target` (a path; a scene folder becomes a `Scene`) with `options`."""
+    def call(self, target, options, progress: bool = False, wait: bool = True):
+        """`run` on `target` (a path; a scene folder becomes a `Scene`) with `options`, under
+        the scene's locks (see the class); `wait` False: a one-line error naming the holder
+        instead of waiting for a lock."""
+        from rawtool import locks
         from rawtool.scene import Scene
 
         where = Scene(target) if self.argument == "scene" else target
-        return self.run(where, options, progress=progress) if self.progress else self.run(where, options)
+        if self.writes is not None:
+            writes = self.writes(where, options)
+        else:
+            from rawtool.stages import PIPELINE
+
+            writes = (self.name,) if self.name in PIPELINE else ()
+        reads = self.read_folders() if writes and self.read_lock else ()
+        with locks.waiting(wait), (Scene(target).locked(writes, reads) if writes else contextlib.nullcontext()):
+            return self.run(where, options, progress=progress) if self.progress else self.run(where, options)
+
+    def read_folders(self) -> tuple[str, ...]:
+        """The stage folders a run reads: `upstream` and `reads`, and theirs, in pipeline order."""
+        from rawtool.scene import stage_table
+
+        table, found, todo = stage_table(), set(), [*self.upstream, *self.reads]
+        while todo:
+            name = todo.pop()
+            if name in table and name not in found:
+                found.add(name)
+                todo += [*table[name].upstream, *table[name].reads]
+        return tuple(n for n in table if n in found)
 
     def command_for(self, root) -> str:
         """The command line that makes this stage for the scene at `root`."""
@@ -289,18 +341,19 @@ def fmt(v) -> str:
 
 
 def command(stage: Stage) -> click.Command:
-    """The click command of a declared stage: its argument, one option per field, `--json`
-    and `--quiet` (on every command, so that scripts may pass them to any); it makes the
-    options, runs the stage on the scene and prints the result."""
+    """The click command of a declared stage: its argument, one option per field, `--json`,
+    `--quiet` and `--wait/--no-wait` (on every command, so that scripts may pass them to any);
+    it makes the options, runs the stage on the scene under its locks (`Stage.call`) and
+    prints the result."""
 
     def callback(**values):
-        as_json, quiet = values.pop("as_json"), values.pop("quiet")
+        as_json, quiet, wait = values.pop("as_json"), values.pop("quiet"), values.pop("wait")
         target = values.pop(stage.argument)
         passed = passed_from_cli(stage, values)
         opts = options_from_cli(stage.options, values)
         if passed:
             opts = dataclasses.replace(opts, passed=passed)
-        result = stage.call(target, opts, progress=not quiet and not as_json)
+        result = stage.call(target, opts, progress=not quiet and not as_json, wait=wait)
         if result is None:  # a process that reports nothing (a training rank other than 0)
             return
         if as_json:
@@ -328,6 +381,13 @@ def command(stage: Stage) -> click.Command:
         )
     )
     params.append(click.Option(["--quiet", "-q", "quiet"], is_flag=True, help="No progress bars."))
+    params.append(
+        click.Option(
+            ["--wait/--no-wait", "wait"],
+            default=True,
+            help="When another rawtool process holds this scene's stage: wait for it (one notice), or exit 2 at once.",
+        )
+    )
     doc = (stage.run.__doc__ or stage.summary).strip().split("\n\n")[0]
     return click.Command(
         stage.name,

@@ -46,6 +46,18 @@ def tiny_scene(tmp_path_factory) -> Scene:
 
 
 @pytest.fixture(scope="session")
+def photos_scene(tmp_path_factory) -> Scene:
+    """10 views, 160×120, with JPEGs that COLMAP registers in seconds (synth only: copy it)."""
+    return make_scene(tmp_path_factory.mktemp("photos") / "s", views=10, width=160, height=120)
+
+
+def copy_scene(scene: Scene, root: Path, *leave_out: str) -> Scene:
+    """A copy of a scene folder without the named top-level entries (shell patterns)."""
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns(*leave_out) if leave_out else None)
+    return Scene(root)
+
+
+@pytest.fixture(scope="session")
 def clean_bracketed_scene(tmp_path_factory) -> Scene:
     """4 views, 2 shutter speeds, miscalibrated fast shutter, BGGR, no noise, ISO 800."""
     return make_scene(tmp_path_factory.mktemp("clean"), views=4, width=48, height=40, iso=800, cfa="BGGR", **BRACKETED)

@@ -166,16 +166,15 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
     run_key = json.dumps(
         {"config": config, "inputs": [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in inputs]}
     )
-    with StageWriter(scene, "ingest", config, resume_key=run_key) as wr:
+    with StageWriter(scene, "ingest", config, resume_key=run_key, progress_files=(DONE,)) as wr:
         wr.record_inputs(inputs)
         done_path = wr.dir() / DONE
         frames = json.loads(done_path.read_text()) if wr.resumed and done_path.is_file() else []
         if frames:
             wr.decide("resumed", len(frames), f"frames 1-{len(frames)} kept from an interrupted run")
-        for m in metas:
-            for warning in m.warnings:
-                wr.warn(warning)
         todo = list(zip(files, metas, times))[len(frames) :]
+        frame_bytes = int(np.prod(shape[1:])) * (np.dtype(np.float32).itemsize + np.dtype(bool).itemsize)
+        wr.require_space(len(todo) * frame_bytes, f"the arrays of {len(todo)} frame(s)")
         noise_s = 0.0
         with (
             NpyStackWriter(wr.path("bayer"), shape, np.float32, resume=bool(frames)) as bayer,
@@ -207,6 +206,9 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
                 )
                 write_json_atomic(done_path, frames)  # frame i is on disk: an interrupted run resumes after it
         done_path.unlink()
+        for m in metas:  # once every frame has been read: a file that fails says so in its one line alone
+            for warning in m.warnings:
+                wr.warn(warning)
         noise = scene_noise(frames, bin2x2)
         write_json_atomic(wr.path("frames"), {"frames": frames, "noise": noise})
         wr.decide("noise_model", noise["model"], noise_reason(noise, len(frames), bin2x2))
@@ -260,4 +262,6 @@ def normalised_frame(path, meta, bin2x2: bool):
     return bin_bayer_2x2(z, s) if bin2x2 else (z, s)
 
 
-STAGE = Stage("ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs)
+STAGE = Stage(
+    "ingest", "DNG + EXIF → normalised Bayer data + metadata", IngestOptions, run, inputs=raw_inputs, reads=("synth",)
+)

@@ -41,6 +41,7 @@ from rawtool.io.images import write_jpeg
 from rawtool.progress import progress as progress_bar
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter, poses_inputs, write_json_atomic
+from rawtool.stages.ingest import IngestOutput
 
 MIN_IMAGES = 3
 EXHAUSTIVE_MAX_IMAGES = 100  # above this, exhaustive matching's N² pairs cost more than they give
@@ -384,8 +385,7 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
             raise RawtoolError(
                 f"{scene.images_dir}: no images (and no raw/*.dng to make previews from); put the camera JPEGs there"
             )
-        ingest_manifest = scene.require("ingest")
-        n_images = ingest_manifest["figures"]["frames"]
+        n_images = IngestOutput.read(scene).frames
     else:
         n_images = len(files)
     if n_images < MIN_IMAGES:
@@ -500,7 +500,12 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
 
 
 STAGE = Stage(
-    "poses", "camera poses (COLMAP, retried) + LLFF / nerfstudio exports", PosesOptions, run, inputs=poses_inputs
+    "poses",
+    "camera poses (COLMAP, retried) + LLFF / nerfstudio exports",
+    PosesOptions,
+    run,
+    inputs=poses_inputs,
+    reads=("synth", "ingest"),
 )
 
 

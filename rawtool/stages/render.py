@@ -24,7 +24,7 @@ import numpy as np
 
 from rawtool.declare import Options, Stage, option
 from rawtool.errors import RawtoolError
-from rawtool.scene import Scene, StageWriter, manifests_input
+from rawtool.scene import Scene, StageWriter, allocated_bytes, manifests_input
 
 VIEW_SETS = ("test", "train", "views")
 PATH_SETS = ("spiral", "ellipse", "auto")
@@ -185,6 +185,7 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
         white = opts.exposure if opts.exposure is not None else views.display_white(trained.train[0])
     raw_to_rgb = views.raw_to_rgb
     encoder = video_encoder()
+    total, done = sum(len(names) for _, _, names, _ in sets), 0
     with StageWriter(scene, "render", opts.config()) as wr:
         wr.record_inputs(STAGE.inputs(scene))
         rays, seconds, written = 0, 0.0, {}
@@ -220,6 +221,9 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
                 write_exr(path("opacity"), out["opacity"], opts.half, attrs)
                 write_png(path("png"), png)
                 pngs.append(png)
+                done += 1
+                if done == 1 and total > 1:  # one frame on disk: the others' size is known
+                    wr.require_space(allocated_bytes([wr.dir()]) * (total - 1), f"{total - 1} more frames")
             written[set_name] = len(names)
             if is_path and encoder is not None:
                 write_mp4(wr.path("video", set=set_name), pngs, opts.fps, encoder[1])

@@ -189,4 +189,5 @@ STAGE = Stage(
     upstream=("ingest",),
     argument="source",
     describe=describe,
+    writes=lambda source, opts: ("tonemap",) if Path(source).is_dir() else (),
 )
