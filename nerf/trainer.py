@@ -12,17 +12,25 @@ Progress p ∈ [0, 1] drives the learning rate and the regulariser's annealing:
 p = max(step / steps, train_seconds / time_budget); growth and occupancy updates go by step.
 Training seconds exclude held-out evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
 step-limited run is bit-reproducible for a seed, a time-limited one is not.
-Files in `out_dir`: `checkpoint.pt` (written atomically: temp file, then rename) and
+Files in `out_dir`: `checkpoint.pt`, `checkpoint.prev.pt` while training (the one before, so
+that a checkpoint damaged later still leaves one to resume from; see `save_checkpoint`) and
 `metrics.csv`, one row per `log_every` steps: step, wall_s, loss, train_psnr (of the batch
 against its noisy targets, peak 1), heldout_psnr and heldout_ssim (when `evaluate` ran), lr, samples_per_ray
 (after culling), occupied (fraction of the occupancy grid), skipped_steps (NaN guard).
 Under torchrun the ranks share each batch (`nerf.distributed`; `batch_rays` a multiple of the
 number of ranks) and rank 0 writes the files.
+Checkpoints hold tensors and plain data only, with their `digest` (`state_digest`), and are
+read with torch's weights-only unpickler: a file carrying pickled code is refused, never run.
 """
 
 import csv
+import errno
+import hashlib
+import io
 import math
 import os
+import pickle
+import re
 import signal
 import threading
 import time
@@ -42,6 +50,7 @@ from nerf.rays import Cameras, pixel_centres, pixel_rays, space_from_dict
 from nerf.sampling import OccupancyGrid
 
 CHECKPOINT = "checkpoint.pt"
+PREVIOUS = "checkpoint.prev.pt"
 METRICS = "metrics.csv"
 METRIC_COLUMNS = (
     "step",
@@ -297,21 +306,123 @@ class StopRequest:
             signal.signal(signal.SIGINT, self.previous)
 
 
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used: truncated, corrupt, or carrying pickled code."""
+
+
+def state_digest(state) -> str:
+    """SHA-256 of a checkpoint's content: every tensor's dtype, shape and bytes and every plain
+    value, in key order (the `digest` entry left out), as saved and as loaded back."""
+    h = hashlib.sha256()
+
+    def walk(x):
+        if isinstance(x, torch.Tensor):
+            t = x.detach().cpu().contiguous().reshape(-1)
+            h.update(f"T{t.dtype}{tuple(x.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes())
+        elif isinstance(x, dict):
+            h.update(b"{")
+            for k in sorted(x, key=repr):
+                if k != "digest":
+                    h.update(repr(k).encode())
+                    walk(x[k])
+            h.update(b"}")
+        elif isinstance(x, (list, tuple)):
+            h.update(b"[" if isinstance(x, list) else b"(")
+            for v in x:
+                walk(v)
+            h.update(b"]")
+        else:
+            h.update(f"{type(x).__name__}:{x!r};".encode())
+
+    walk(state)
+    return h.hexdigest()
+
+
 def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temp file beside `path`, then an atomic rename."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    """Write `state` and its digest to `path`, keeping the checkpoint there as PREVIOUS until
+    the new one is on disk in full: serialised in memory, written to a temp file beside it,
+    synced and read back (the bytes must match), then renamed into place. At any moment of
+    a kill, `path` or PREVIOUS holds a whole checkpoint; disk space peaks at two of them."""
+    buffer = io.BytesIO()
+    torch.save({**state, "digest": state_digest(state)}, buffer)
+    data = buffer.getvalue()
+    path = Path(path)
+    previous, tmp = path.with_name(PREVIOUS), path.with_name(f".{path.name}.tmp{os.getpid()}")
+    if path.exists():
+        previous.unlink(missing_ok=True)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if hashlib.sha256(tmp.read_bytes()).digest() != hashlib.sha256(data).digest():
+            raise OSError(errno.EIO, "the checkpoint read back differs from what was written", str(tmp))
+        if path.exists():
+            os.replace(path, previous)
+        os.replace(tmp, path)
+    except OSError as e:
+        e.filename = e.filename or str(tmp)  # a failed write names no file: name the one it was
+        raise
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read_checkpoint(path, device: str = "cpu") -> dict:
+    """A checkpoint's state: tensors and plain data only (torch's weights-only unpickler), its
+    digest checked where it has one. CheckpointError, in words, otherwise."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError("missing") from None
+    except pickle.UnpicklingError as e:
+        found = re.search(r"GLOBAL ([\w.]+)", str(e))  # a class or function to call: code
+        if found:
+            raise CheckpointError(
+                f"refused: it carries pickled code ({found.group(1)}), and checkpoints may hold only tensors "
+                "and plain data"
+            ) from None
+        problem = re.search(r"WeightsUnpickler error:\s*([^\n]+)", str(e))
+        detail = problem.group(1)[:120] if problem else "unpickling failed"
+        raise CheckpointError(f"truncated or corrupt ({detail})") from None
+    except (RuntimeError, EOFError, ValueError, OSError) as e:
+        raise CheckpointError(f"truncated or corrupt ({str(e).splitlines()[0][:120] or type(e).__name__})") from None
+    if not isinstance(state, dict) or "model" not in state:
+        raise CheckpointError("not a checkpoint of this trainer (no model state)")
+    if "digest" in state and state["digest"] != state_digest(state):
+        raise CheckpointError("corrupt (its content does not match its digest)")
+    return state
+
+
+def latest_checkpoint(out_dir) -> tuple[dict | None, Path | None, list[str]]:
+    """(state, path) of the newest usable checkpoint in `out_dir` (CHECKPOINT, else PREVIOUS;
+    None, None without one) and one line for each unusable one before it."""
+    problems = []
+    candidates = [p for p in (Path(out_dir) / CHECKPOINT, Path(out_dir) / PREVIOUS) if p.is_file()]
+    for i, path in enumerate(candidates):
+        try:
+            state = read_checkpoint(path)
+        except CheckpointError as e:
+            later = candidates[i + 1 :]
+            problems.append(
+                f"{path}: {e}; " + (f"resuming from {later[0].name}" if later else "training starts afresh")
+            )
+            continue
+        return state, path, problems
+    return None, None, problems
 
 
 def load_model(path, device: str = "cpu") -> RadianceModel:
-    """The model of a checkpoint, ready to render."""
-    state = torch.load(path, map_location=device, weights_only=False)
-    cfg = TrainConfig(**{**state["config"], "device": device})
-    model = build_model(
-        cfg, space_from_dict(state["space"]), state["n_shutters"], state["reference_shutter"], state["resolution"]
-    )
-    model.load_state_dict(state["model"])
+    """The model of a checkpoint, ready to render (CheckpointError for a file that is not one)."""
+    state = read_checkpoint(path, device)
+    try:
+        cfg = TrainConfig(**{**state["config"], "device": device})
+        model = build_model(
+            cfg, space_from_dict(state["space"]), state["n_shutters"], state["reference_shutter"], state["resolution"]
+        )
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"not a checkpoint of this trainer ({type(e).__name__}: {str(e)[:120]})") from None
     return model
 
 
@@ -387,7 +498,9 @@ def train(
     generator = torch.Generator().manual_seed(cfg.seed)
     rank, world = distributed.rank_and_world()
     jitter = generator if world == 1 else torch.Generator()  # each rank's own sample jitter
-    state = torch.load(ckpt_path, weights_only=False) if resume and ckpt_path.exists() else None
+    state, resumed_from, _ = latest_checkpoint(out_dir) if resume else (None, None, [])
+    if rank == 0 and resumed_from is not None and resumed_from != ckpt_path:
+        ckpt_path.unlink(missing_ok=True)  # unusable: the next checkpoint must not keep it as the previous one
     if state is not None:
         model = build_model(cfg, space, data.n_shutters, data.reference_shutter, state["resolution"])
         model.load_state_dict(state["model"])
@@ -506,5 +619,7 @@ def train(
                 last_ckpt = seconds
             if requested:
                 raise KeyboardInterrupt
+    if rank == 0:
+        (out_dir / PREVIOUS).unlink(missing_ok=True)  # the final checkpoint is written in full
     scores = heldout or {}
     return TrainResult(model, step, seconds, skipped, scores.get("psnr"), scores.get("ssim"), ckpt_path)

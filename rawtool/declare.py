@@ -214,8 +214,9 @@ class Stage:
             from rawtool.stages import PIPELINE
 
             writes = (self.name,) if self.name in PIPELINE else ()
-        reads = self.read_folders() if writes and self.read_lock else ()
-        with locks.waiting(wait), (Scene(target).locked(writes, reads) if writes else contextlib.nullcontext()):
+        reads = self.read_folders() if self.read_lock else ()
+        held = Scene(target).locked(writes, reads) if writes else contextlib.nullcontext()  # `target`: a path
+        with locks.waiting(wait), held:
             return self.run(where, options, progress=progress) if self.progress else self.run(where, options)
 
     def read_folders(self) -> tuple[str, ...]:

@@ -10,8 +10,9 @@ file it locked is still the one at the path.
 An exclusive holder writes `{pid, command, since}` into the file, which names it to those
 that wait (`holders`; on Linux `/proc/locks` names shared holders too). Locks belong to open
 files, so they also keep threads of one process apart; a thread holding a lock gets it again
-at once (nested `hold`). The default of `wait` is the context's (`waiting`), set by the
-command line's `--wait/--no-wait`.
+at once (nested `hold`), and so do the processes it starts to do its work within `lent` (the
+training ranks of `rawtool train --nproc`). The default of `wait` is the context's
+(`waiting`), set by the command line's `--wait/--no-wait`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from pathlib import Path
 from rawtool.errors import RawtoolError
 
 WAIT = contextvars.ContextVar("rawtool_lock_wait", default=True)
+LENT = "RAWTOOL_LENT_LOCKS"  # environment: lock paths a parent process holds for this one
 _HELD: dict[tuple[int, str], bool] = {}  # (thread, lock path) → shared, for the locks this process holds
 _UNSUPPORTED = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 
@@ -59,6 +61,9 @@ def hold(path: Path, shared: bool = False, wait: bool | None = None, what: str |
     """Hold the lock file `path` for the block: exclusive, or `shared`. `what` names what it
     guards in notices and errors (default: the path)."""
     key = (threading.get_ident(), os.path.abspath(path))
+    if key[1] in os.environ.get(LENT, "").split(os.pathsep):
+        yield  # held by the process that started this one to do its work
+        return
     if key in _HELD:
         if _HELD[key] and not shared:
             raise RuntimeError(f"{path}: held shared by this thread; an exclusive lock would deadlock")
@@ -72,6 +77,22 @@ def hold(path: Path, shared: bool = False, wait: bool | None = None, what: str |
         del _HELD[key]
         if fd is not None:
             _release(Path(path), fd, shared)
+
+
+@contextlib.contextmanager
+def lent():
+    """Let the processes started in the block count this thread's locks as theirs (helpers of
+    this run, e.g. training ranks, which would otherwise wait for their own parent)."""
+    mine = [path for thread, path in _HELD if thread == threading.get_ident()]
+    before = os.environ.get(LENT)
+    os.environ[LENT] = os.pathsep.join([*mine, *([before] if before else [])])
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[LENT]
+        else:
+            os.environ[LENT] = before
 
 
 def _acquire(path: Path, shared: bool, wait: bool, what: str) -> int | None:

@@ -10,8 +10,10 @@ from conftest import assert_one_line_error, run_cli
 from nerf.mpi import defocus, over_composite
 from nerf.poses import average_pose
 from nerf.rays import make_cameras, ndc_space_for
+from nerf.trainer import state_digest
 from nerf.views import render_image
 from rawtool.io.images import read_exr, read_image
+from rawtool.scene import sha256_file
 from rawtool.stages import defocus as stage
 from rawtool.stages.views import load_trained
 
@@ -29,14 +31,17 @@ def test_mpi_is_cached_until_the_checkpoint_changes(trained_scene):
     assert again["decisions"]["mpi"]["value"] == "reused" and "bake_s" not in again["timings"]
     other = stage.run(trained_scene, stage.DefocusOptions(planes=10, samples_per_plane=2), progress=False)
     assert other["decisions"]["mpi"]["value"] == "baked"
-    # a changed checkpoint (the colour of every sample doubled) is baked anew
-    path = trained_scene.artifact("train", "checkpoint")
-    original = path.read_bytes()
+    # a changed checkpoint (the colour of every sample doubled), as a new training run writes it, is baked anew
+    path, manifest = trained_scene.artifact("train", "checkpoint"), trained_scene.stage_dir("train") / "manifest.json"
+    original, original_manifest = path.read_bytes(), manifest.read_text()
     try:
-        state = torch.load(path, weights_only=False)
+        state = torch.load(path, weights_only=True)
         key = next(k for k in state["model"] if k.endswith("head.shift"))
         state["model"][key] = state["model"][key] + np.log(2.0)
-        torch.save(state, path)
+        torch.save({**state, "digest": state_digest(state)}, path)
+        m = json.loads(original_manifest)
+        m["checksums"]["checkpoint.pt"] = {"size": path.stat().st_size, "sha256": sha256_file(path)}
+        manifest.write_text(json.dumps(m))
         c0, _ = cached_mpi(trained_scene)
         changed = stage.run(trained_scene, stage.DefocusOptions(planes=10, samples_per_plane=2), progress=False)
         assert changed["decisions"]["mpi"]["value"] == "baked" and "changed" in changed["decisions"]["mpi"]["why"]
@@ -46,6 +51,7 @@ def test_mpi_is_cached_until_the_checkpoint_changes(trained_scene):
         assert float(ratio) == pytest.approx(2.0, rel=0.02)
     finally:
         path.write_bytes(original)
+        manifest.write_text(original_manifest)
 
 
 def test_output_is_algorithm_1_on_the_cached_mpi(trained_scene):

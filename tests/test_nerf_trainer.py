@@ -3,6 +3,7 @@ end-to-end training runs on small synthetic scenes (rawtool synth + ingest)."""
 
 import csv
 import math
+import os
 import signal
 from dataclasses import replace
 
@@ -11,7 +12,20 @@ import torch
 from conftest import BRACKETED, make_scene
 
 from nerf import trainer as trainer_module
-from nerf.trainer import METRIC_COLUMNS, TrainConfig, TrainData, learning_rate_factor, load_model, resolution_at, train
+from nerf.trainer import (
+    CHECKPOINT,
+    METRIC_COLUMNS,
+    PREVIOUS,
+    CheckpointError,
+    TrainConfig,
+    TrainData,
+    latest_checkpoint,
+    learning_rate_factor,
+    load_model,
+    resolution_at,
+    state_digest,
+    train,
+)
 from rawtool.stages import bounds, ingest, poses
 from rawtool.stages import train as train_stage
 
@@ -89,7 +103,7 @@ def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path, 
 
     with pytest.raises(KeyboardInterrupt):
         train(small_scene.data, small_scene.space, SMALL, tmp_path / "resumed", progress=interrupt)
-    assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=False)["step"] == 20
+    assert torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=True)["step"] == 20
     resumed = train(small_scene.data, small_scene.space, SMALL, tmp_path / "resumed")
     assert resumed.step == straight.step == 40
     a, b = straight.model.state_dict(), resumed.model.state_dict()
@@ -99,6 +113,64 @@ def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path, 
     rows = read_metrics(tmp_path / "resumed" / "metrics.csv")
     assert [int(r["step"]) for r in rows] == [10, 20, 30, 40]
     assert tuple(rows[0]) == METRIC_COLUMNS
+
+
+def interrupt_at(step):
+    """A `progress` callback that presses Ctrl-C once the trainer logs `step`."""
+
+    def interrupt(row):
+        if int(row["step"]) == step:
+            signal.raise_signal(signal.SIGINT)
+
+    return interrupt
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_a_damaged_checkpoint_resumes_from_the_previous_one(small_scene, tmp_path, damage):
+    """Checkpoints every step: interrupted at step 20, `checkpoint.pt` holds step 20 and
+    `checkpoint.prev.pt` step 19. The first damaged (a flipped byte, which torch itself loads,
+    or a truncation), training resumes from the second, named in one line, and ends with the
+    model of an uninterrupted run."""
+    cfg = replace(SMALL, checkpoint_every_s=0.0)
+    straight = train(small_scene.data, small_scene.space, cfg, tmp_path / "straight")
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        train(small_scene.data, small_scene.space, cfg, out, progress=interrupt_at(20))
+    latest = out / CHECKPOINT
+    data = bytearray(latest.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0x01
+    latest.write_bytes(bytes(data if damage == "flip" else data[: len(data) // 3]))
+    state, path, problems = latest_checkpoint(out)
+    assert path == out / PREVIOUS and state["step"] == 19
+    reason = "corrupt (its content does not match its digest)" if damage == "flip" else "truncated or corrupt ("
+    assert len(problems) == 1 and problems[0].startswith(f"{latest}: {reason}")
+    assert problems[0].endswith("; resuming from checkpoint.prev.pt")
+    resumed = train(small_scene.data, small_scene.space, cfg, out)
+    assert resumed.step == 40 and not (out / PREVIOUS).exists()
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_checkpoints_hold_only_plain_data_and_refuse_code(small_scene, tmp_path):
+    result = train(small_scene.data, small_scene.space, replace(SMALL, steps=5), tmp_path)
+    state = torch.load(result.checkpoint, weights_only=True)  # tensors, numbers, strings, tuples, dicts
+    assert state["digest"] == state_digest(state)
+    marker = tmp_path / "ran"
+    state["space"] = Payload(marker)
+    torch.save(state, result.checkpoint)
+    with pytest.raises(CheckpointError, match=r"^refused: it carries pickled code \(posix.system\)"):
+        load_model(result.checkpoint)
+    assert latest_checkpoint(tmp_path)[0] is None and not marker.exists()
+
+
+class Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch '{self.marker}'",))
 
 
 def test_nan_targets_are_skipped_and_counted(small_scene, tmp_path, optimiser):

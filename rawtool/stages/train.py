@@ -20,6 +20,7 @@ from __future__ import annotations
 import ast
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
@@ -28,6 +29,7 @@ from typing import ClassVar
 import numpy as np
 
 from nerf.config import EPSILON, POWER, TrainConfig
+from rawtool import locks
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, StageWriter, fingerprint, manifests_input
@@ -284,6 +286,7 @@ class Prepared:
     against: str  # what held-out PSNR is measured against
     noisy_psnr: float | None  # the noisy input's PSNR on the scored held-out views (with a truth)
     eval_size: tuple  # (width, height) at which held-out views are scored during training
+    left_out: str | None  # the warning naming posed images without raw frames and the reverse
 
 
 def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
@@ -389,6 +392,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         "clean ground truth (synth)" if has_truth else "noisy held-out frames",
         float(np.mean(noisy)) if noisy else None,
         (w // k, h // k),
+        views.left_out,
     )
 
 
@@ -413,19 +417,31 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
     others train beside it (and return None)."""
     from nerf import distributed, trainer
 
-    p = prepare(scene, opts)
+    with scene.reading(*STAGE.read_folders()):  # held while the data loads, not while it trains
+        p = prepare(scene, opts)
+        upstream = {scene.rel(f): fingerprint(f) for f in STAGE.inputs(scene)}
     data, cfg = p.data, p.config
     if rank > 0:
         trainer.train(data, p.space, cfg, distributed.share(None))
         return None
     config = {**opts.config(), "train_config": json.loads(json.dumps(asdict(cfg)))}
-    upstream = STAGE.inputs(scene)
     same_run = {k: v for k, v in config.items() if k != "nproc"}  # a run resumes on any number of processes
-    run_key = json.dumps({"config": same_run, "inputs": [fingerprint(f)["sha256"] for f in upstream]}, sort_keys=True)
-    with StageWriter(scene, stage_name(opts.mode), config, resume_key=run_key) as wr:
+    run_key = json.dumps({"config": same_run, "inputs": [fp["sha256"] for fp in upstream.values()]}, sort_keys=True)
+    with StageWriter(
+        scene,
+        stage_name(opts.mode),
+        config,
+        inputs=upstream,
+        resume_key=run_key,
+        progress_files=(trainer.CHECKPOINT, trainer.PREVIOUS),
+    ) as wr:
         if world > 1:
             distributed.share(str(wr.dir()))
-        wr.record_inputs(upstream)
+        _, resume_from, problems = trainer.latest_checkpoint(wr.dir())
+        for problem in problems:
+            wr.warn(problem)
+        if p.left_out:
+            wr.warn(p.left_out)
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
         wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
         wr.decide("saturation_mask", p.saturated > 0, saturation_reason(p.saturated))
@@ -446,7 +462,7 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         wr.decide(
             "heldout_reference", p.against, f"held-out PSNR: affine-aligned (eqs. 29-30) sRGB against the {p.against}"
         )
-        resumed = wr.resumed and (wr.dir() / trainer.CHECKPOINT).is_file()
+        resumed = wr.resumed and resume_from is not None
         bar = _Bar(opts.steps, "train") if progress else None
         t0 = time.perf_counter()
         result = trainer.train(data, p.space, cfg, wr.dir(), evaluate=p.evaluate, progress=bar.update if bar else None)
@@ -472,8 +488,14 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         if result.skipped_steps:
             wr.warn(f"the NaN guard skipped {result.skipped_steps} steps")
         return wr.commit(
-            TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr, p.against)
+            TrainOutput(opts.mode, [p.names[i] for i in p.test], result.step, result.heldout_psnr, p.against),
+            checksums=("checkpoint",),
         )
+
+
+def folders_written(opts: TrainOptions) -> tuple[str, ...]:
+    """The stage folder a training run writes (and locks): under torchrun only rank 0 writes it."""
+    return (stage_name(opts.mode),) if os.environ.get("RANK", "0") == "0" else ()
 
 
 def launch(scene: Scene, opts: TrainOptions, progress: bool) -> dict:
@@ -498,7 +520,8 @@ def launch(scene: Scene, opts: TrainOptions, progress: bool) -> dict:
         max_restarts=0,
     )
     try:
-        result = elastic_launch(config, rank_main)(str(scene.root), opts, progress)[0]
+        with locks.lent():  # the ranks write the stage this process holds
+            result = elastic_launch(config, rank_main)(str(scene.root), opts, progress)[0]
     except SignalException as e:  # Ctrl-C: the launcher passed it on to the ranks, which checkpointed
         raise KeyboardInterrupt from e
     if isinstance(result, str):
@@ -554,6 +577,8 @@ STAGE = Stage(
     run,
     inputs=manifests_input(*_UPSTREAM),
     upstream=_UPSTREAM,
+    writes=lambda where, opts: folders_written(opts),
+    read_lock=False,
 )
 # The LDR baseline's folder: the same declaration, written by `rawtool train --mode ldr`.
 LDR = replace(STAGE, name="train_ldr", summary="the LDR-NeRF baseline, for comparison", command="train --mode ldr")

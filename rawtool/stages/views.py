@@ -10,6 +10,7 @@ DNGs) at their own exposure; `ratio` is t_i / t_max (1 for the longest shutter).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,6 +60,7 @@ class PosedViews:
     layout: str  # "forward" | "360"
     near: float
     far: float
+    left_out: str | None = None  # the one warning line of `left_out_message`, when views were left out
 
     @property
     def ratio(self) -> torch.Tensor:
@@ -91,8 +93,17 @@ class PosedViews:
         return truth_white(reference, np.asarray(self.frames[i]["raw_to_rgb"]), self.pattern, p)
 
 
+def left_out_message(images: list[str], frames: list[str]) -> str | None:
+    """The warning line of the posed images without a raw frame and the raw frames without a
+    posed image (files, as the scene names them), None when there are none."""
+    kinds = ((images, "posed image(s) without a raw frame"), (frames, "raw frame(s) without a posed image"))
+    parts = [f"{len(f)} {what} ({', '.join(f[:8])}{', …' if len(f) > 8 else ''})" for f, what in kinds if f]
+    return f"left out of training: {' and '.join(parts)}" if parts else None
+
+
 def load_views(scene: Scene) -> PosedViews:
-    """The posed views of an ingested, posed and bounded scene."""
+    """The posed views of an ingested, posed and bounded scene: those with both a pose and a
+    raw frame (`left_out` names the others)."""
     bayer, saturated, frames, _ = scene.load_ingest()
     posed = PosesOutput.cameras(scene)
     scene.require("bounds")
@@ -100,6 +111,11 @@ def load_views(scene: Scene) -> PosedViews:
     limits = BoundsOutput.read(scene)
     by_name = {f["name"]: f for f in frames}
     names = [n for n in posed.names if n in by_name]
+    files = {v["name"]: v.get("file", v["name"]) for v in json.loads(path.read_text())["views"]}
+    left_out = left_out_message(
+        [files.get(n, n) for n in posed.names if n not in by_name],
+        [f["file"] for f in frames if f["name"] not in set(posed.names)],
+    )
     if len(names) < 2:
         raise RawtoolError(
             f"{path}: fewer than 2 posed views match the ingested frames; rerun `rawtool poses {scene.root}`"
@@ -121,6 +137,7 @@ def load_views(scene: Scene) -> PosedViews:
         layout=limits.layout,
         near=limits.near,
         far=limits.far,
+        left_out=left_out,
     )
 
 
@@ -134,11 +151,17 @@ class TrainedRun:
     mode: str  # "raw" | "ldr"
     train: list  # view indices
     test: list
+    command: str  # the command that trains it again
 
     def load_model(self, device: str = "cpu"):
-        from nerf.trainer import load_model
+        """The trained model; a one-line error for a checkpoint that is not one (truncated,
+        corrupt, or carrying pickled code, which is never run)."""
+        from nerf.trainer import CheckpointError, load_model
 
-        return load_model(self.checkpoint, device)
+        try:
+            return load_model(self.checkpoint, device)
+        except CheckpointError as e:
+            raise RawtoolError(f"{self.checkpoint}: {e}; rerun `{self.command}`") from None
 
 
 def trained_run(scene: Scene, views: PosedViews, stage: str = "train") -> TrainedRun:
@@ -147,12 +170,10 @@ def trained_run(scene: Scene, views: PosedViews, stage: str = "train") -> Traine
 
     m = scene.require(stage)
     record = TrainOutput.read(scene, stage)
-    checkpoint = scene.artifact(stage, "checkpoint")
-    if not checkpoint.is_file():
-        raise RawtoolError(f"{checkpoint}: missing; rerun `rawtool train {scene.root}`")
+    checkpoint = scene.verified(stage, "checkpoint")
     test = [views.names.index(n) for n in record.holdout if n in views.names]
     train = [i for i in range(len(views.names)) if i not in set(test)]
-    return TrainedRun(stage, m, checkpoint, record.mode, train, test)
+    return TrainedRun(stage, m, checkpoint, record.mode, train, test, scene.command_for(stage))
 
 
 def load_trained(scene: Scene, stage: str = "train") -> tuple[PosedViews, TrainedRun]:
