@@ -129,8 +129,8 @@ def match_features(
     database: Path, names: list[str], matcher: str, seed: int, work_dir: Path, overlap: int = 10, loop_period: int = 10
 ) -> int:
     """Match and geometrically verify features in `database`: 'exhaustive' (every pair) or
-    'sequential' (`sequential_pairs`); RANSAC seeded with `seed`. Returns the number of
-    verified image pairs."""
+    'sequential' (`sequential_pairs` of `names`, in their order); RANSAC seeded with `seed`.
+    Returns the number of verified image pairs."""
     import pycolmap
 
     verification = pycolmap.TwoViewGeometryOptions()
@@ -142,22 +142,44 @@ def match_features(
                 database, matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
             )
         elif matcher == "sequential":
-            pair_file = Path(work_dir) / "pairs.txt"
-            pair_file.write_text(
-                "".join(f"{names[i]} {names[j]}\n" for i, j in sequential_pairs(len(names), overlap, loop_period))
-            )
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(pair_file)
-            pycolmap.match_image_pairs(
-                database,
-                matching_options=matching,
-                pairing_options=pairing,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
+            with ids_as_names(database) as ids:
+                pair_file = Path(work_dir) / "pairs.txt"
+                pairs = sequential_pairs(len(names), overlap, loop_period)
+                pair_file.write_text("".join(f"{ids[names[i]]} {ids[names[j]]}\n" for i, j in pairs))
+                pairing = pycolmap.ImportedPairingOptions()
+                pairing.match_list_path = str(pair_file)
+                pycolmap.match_image_pairs(
+                    database,
+                    matching_options=matching,
+                    pairing_options=pairing,
+                    verification_options=verification,
+                    device=pycolmap.Device.cpu,
+                )
         else:
             raise ValueError(f"unknown matcher {matcher!r}")
     return verified_pairs(database)
+
+
+@contextlib.contextmanager
+def ids_as_names(database: Path):
+    """Rename the database's images to their ids for the block (yielding image name → id name),
+    and back after it: COLMAP splits a pair list's lines at spaces, so `IMG 0001.jpg` would
+    match nothing there."""
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        images = db.read_all_images()
+        names = {image.image_id: image.name for image in images}
+        for image in images:
+            image.name = str(image.image_id)
+            db.update_image(image)
+    try:
+        yield {name: str(image_id) for image_id, name in names.items()}
+    finally:
+        with pycolmap.Database.open(database) as db:
+            for image in db.read_all_images():
+                image.name = names[image.image_id]
+                db.update_image(image)
 
 
 def verified_pairs(database: Path) -> int:
