@@ -141,7 +141,7 @@ def test_train_nproc_2_trains_on_two_ranks_and_writes_one_stage(tmp_path, monkey
     bounds.run(scene)
     settings = {"resolution": (16, 12, 8), "initial_resolution": (8, 6, 4), "samples_per_ray": 16}
     opts = train_stage.TrainOptions(steps=10, time_budget=0, batch_rays=256, nproc=2, eval_views=1, trainer=settings)
-    manifest = train_stage.run(scene, opts, progress=False)
+    manifest = train_stage.STAGE.call(scene.root, opts)  # as the command line: the ranks work under its lock
     assert manifest["decisions"]["ranks"]["value"] == 2
     assert manifest["figures"]["steps"] == 10 and manifest["config"]["nproc"] == 2
     assert (scene.root / "train" / "checkpoint.pt").is_file()
