@@ -214,7 +214,7 @@ class Stage:
             from rawtool.stages import PIPELINE
 
             writes = (self.name,) if self.name in PIPELINE else ()
-        reads = self.read_folders() if self.read_lock else ()
+        reads = self.read_folders() if writes and self.read_lock else ()  # a single file's tonemap loads no table
         held = Scene(target).locked(writes, reads) if writes else contextlib.nullcontext()  # `target`: a path
         with locks.waiting(wait), held:
             return self.run(where, options, progress=progress) if self.progress else self.run(where, options)

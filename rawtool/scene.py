@@ -651,8 +651,8 @@ class StageWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        """Remove the temp folders of a failed run (unless a resumable run was interrupted after
-        writing something), turn a full disk into its one line, release the lock."""
+        """Remove the temp folders of a failed run (unless a resumable run was interrupted once
+        one of its `progress_files` existed), turn a full disk into its one line, release the lock."""
         try:
             if exc_type is None:
                 return False

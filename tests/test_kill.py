@@ -67,6 +67,7 @@ def fork():
     """Start `rawtool ARGS` forked from a server with the heavy modules imported."""
     context = multiprocessing.get_context("forkserver")
     heavy = ["torch", "pycolmap", "rawtool.cli", "rawtool.stages.views", "rawtool.stages.evaluate", "nerf.mpi"]
+    heavy += ["rawtool.stages.tonemap", "rawtool.stages.synth"]
     context.set_forkserver_preload([*heavy, __name__])
     before = os.environ.get("NERF_COMPILE")
     os.environ["NERF_COMPILE"] = "0"  # the server's environment, which its children inherit
@@ -134,8 +135,9 @@ def test_killed_at_random_moments_then_rerun_equals_an_uninterrupted_run(stage, 
         reference, scene = (copy_scene(pipeline, p) for p in where)
     seconds = run_to_end(fork, stage, reference)
     rng = np.random.default_rng(sorted(COMMANDS).index(stage))
-    killed = 0
-    for _ in range(POINTS):
+    killed = attempts = 0
+    while killed < POINTS and attempts < 4 * POINTS:  # POINTS kills that land in a run
+        attempts += 1
         t0 = time.perf_counter()
         p = fork(stage, scene.root, "-q", *COMMANDS[stage])
         p.join(rng.uniform(0.0, seconds))
@@ -147,7 +149,7 @@ def test_killed_at_random_moments_then_rerun_equals_an_uninterrupted_run(stage, 
         assert p.exitcode in (-signal.SIGKILL, 0)
         killed += p.exitcode == -signal.SIGKILL
         assert_status_truthful(scene, stage)
-    assert killed >= min(POINTS, 1), "no kill landed in a run"
+    assert killed >= min(POINTS, 1), f"no kill landed in {attempts} runs"
     run_to_end(fork, stage, scene)
     assert_status_truthful(scene, stage)
     assert leftovers(scene, stage) == []
