@@ -5,8 +5,9 @@ import os
 
 import pytest
 
+from rawtool import scene as scene_module
 from rawtool.errors import RawtoolError
-from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, fingerprint, same_file
+from rawtool.scene import MANIFEST, Scene, StageWriter, atomic_path, exchange, fingerprint, same_file
 
 
 def write_raw(scene, name, data=b"raw"):
@@ -84,3 +85,45 @@ def test_atomic_path_keeps_old_file_on_failure(tmp_path):
             raise RuntimeError
     assert target.read_text() == "old" and list(tmp_path.iterdir()) == [target]
     assert same_file(target, fingerprint(target))
+
+
+def test_exchange_swaps_two_folders_in_one_step(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir()
+    b.mkdir()
+    (a / "x").write_text("a")
+    (b / "x").write_text("b")
+    if not exchange(a, b):
+        pytest.skip("no renameat2(RENAME_EXCHANGE) here: swap_in takes two renames")
+    assert (a / "x").read_text() == "b" and (b / "x").read_text() == "a"
+
+
+def test_a_multi_folder_swap_cut_short_is_reported_until_the_stage_reruns(tmp_path, monkeypatch):
+    """synth swaps raw/, images/ and then synth/ in; a process dying between two of them
+    leaves folders of two runs, which status says until synth has run again."""
+    scene = Scene(tmp_path / "s")
+
+    def synth(content):
+        with StageWriter(scene, "synth", {}, targets=("raw", "images")) as w:
+            (w.dir("raw") / "a.dng").write_text(content)
+            (w.dir("images") / "a.jpg").write_text(content)
+            w.path("cameras").write_text("{}")
+            return w.commit()
+
+    synth("old")
+    first_swap_only = scene_module.swap_in
+
+    def dies_after_the_first_swap(tmp, final, old):
+        first_swap_only(tmp, final, old)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(scene_module, "swap_in", dies_after_the_first_swap)
+    with pytest.raises(KeyboardInterrupt):
+        synth("new")
+    monkeypatch.undo()
+    assert (scene.raw_dir / "a.dng").read_text() == "new" and (scene.images_dir / "a.jpg").read_text() == "old"
+    state, reasons = scene.state("synth")
+    assert state == "stale"
+    assert "interrupted while swapping in synth/, raw/, images/: they may come from two runs" in reasons
+    synth("again")
+    assert scene.state("synth") == ("done", []) and not scene.swap_marker("synth").exists()
