@@ -7,7 +7,8 @@ into the sink's buffer and marks the rows it touched; `RowSparseAdam` updates on
 ("lazy" Adam, as torch's SparseAdam: a row's moments decay only when it is touched), and
 `FieldOptimizer` pairs it with torch's fused Adam for the small dense weights.
 Measured on this project's 2-core Xeon under load (12.6 M × 3 table, 316 k rows touched):
-dense zero + clip + fused Adam 1.2-1.3 s a step, the touched rows' gather + compiled update 0.1 s.
+dense zero + clip + fused Adam 1.2-1.3 s a step, the compiled update of the touched rows 0.1 s;
+a whole training step at colour (512, 384, 64) took 0.63× dense Adam's (alternating steps).
 
 Conventions: `gradients()` gathers every parameter's gradient for one step, the tables' as
 (R, C) rows, clipped in place by the trainer, then `step()` applies them (or `discard()`).
