@@ -205,8 +205,9 @@ def _record(path: Path) -> dict:
 
 
 def _proc_locks(path: Path) -> list[tuple[int, bool]] | None:
-    """(pid, shared) of each flock granted on the file (waiters left out); None without /proc/locks.
-    Matched by inode number alone: overlay file systems show the device of the layer below."""
+    """(pid, shared) of each flock granted on the file (waiters left out), once each (a read of
+    /proc/locks while locks come and go can list one twice); None without /proc/locks. Matched
+    by inode number alone: overlay file systems show the device of the layer below."""
     try:
         inode = os.stat(path).st_ino
         lines = Path("/proc/locks").read_text().splitlines()
@@ -219,7 +220,7 @@ def _proc_locks(path: Path) -> list[tuple[int, bool]] | None:
         fields = line.split()
         if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5].rsplit(":", 1)[-1] == str(inode):
             found.append((int(fields[4]), fields[3] == "READ"))
-    return found
+    return list(dict.fromkeys(found))
 
 
 def _cmdline(pid: int) -> str | None:
