@@ -7,6 +7,11 @@ from dataclasses import field as dataclass_field
 # ε and p of the reweighted loss's weight (sg(ŷ) + ε)^-p (supplement eq. 18).
 EPSILON = 1e-3
 POWER = 1.0
+# The weight regulariser's weight by mode, relative to each mode's rendering loss (supplement
+# §3.2: 1e-2 … 1e-1). The LDR baseline's sRGB L2 is ~10× smaller than RawNeRF's reweighted L2,
+# and at 0.1 the regulariser won on the `360` preset: all weight right in front of each camera,
+# held-out 6.7 dB after 600 steps, against 18.7 dB at 0.01 and 19.0 dB without (400 steps).
+REGULARISER_WEIGHTS = {"raw": 0.1, "ldr": 0.01}
 
 
 @dataclass
@@ -22,7 +27,7 @@ class TrainConfig:
     epsilon: float = EPSILON
     power: float = POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"
-    regulariser_weight: float = 0.1
+    regulariser_weight: float | None = None  # None: REGULARISER_WEIGHTS[mode]
     regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
     tv_weight: float = 0.0  # total variation of the colour grid (`losses.grid_tv`, on `tv_vertices` random vertices)
     tv_density_weight: float = 0.0  # the same on the density grid
@@ -41,6 +46,7 @@ class TrainConfig:
     initial_resolution: tuple = (128, 96, 32)
     growth: tuple = (500,)  # steps at which the resolution steps up
     samples_per_ray: int = 32
+    importance_samples: int = 0  # points per ray drawn from the coarse weights, splitting the intervals (0: none)
     occupancy_resolution: tuple = (64, 64, 64)
     occupancy_alpha: float = 1e-2
     occupancy_every: int = 16

@@ -12,7 +12,7 @@ import torch
 
 from nerf.exposure import ExposureCorrection, expose
 from nerf.render import Rendered, composite, compositing_weights, log_transmittance, optical_thickness
-from nerf.sampling import OccupancyGrid, pack, subdivide
+from nerf.sampling import OccupancyGrid, importance_cuts, pack, split_at, subdivide
 
 # Samples whose weight is below this get no colour evaluation (TensoRF's `rayMarch_weight_thres`).
 COLOUR_WEIGHT_THRESHOLD = 1e-4
@@ -28,6 +28,7 @@ class RadianceModel(torch.nn.Module):
         occupancy: OccupancyGrid,
         exposure: ExposureCorrection | None = None,
         samples_per_ray: int = 64,
+        importance_samples: int = 0,
     ):
         super().__init__()
         self.space = space
@@ -35,6 +36,7 @@ class RadianceModel(torch.nn.Module):
         self.occupancy = occupancy
         self.exposure = exposure
         self.samples_per_ray = samples_per_ray
+        self.importance_samples = importance_samples
 
     @property
     def n_coarse(self) -> int:
@@ -48,11 +50,25 @@ class RadianceModel(torch.nn.Module):
         `n_coarse`."""
         return self.n_coarse * math.ceil(self.samples_per_ray / self.n_coarse)
 
-    def fine_samples(self, rays, n_rays: int, device):
-        """Fine intervals (B, K) inside the occupied coarse intervals, and their validity."""
+    def fine_samples(self, rays, n_rays: int, device, randomized: bool = False, generator=None):
+        """Fine intervals (B, K) inside the occupied coarse intervals, and their validity; with
+        `importance_samples` = n, those intervals are then split at n points drawn from their
+        compositing weights (`sampling.importance_cuts`, density at their midpoints, no
+        gradient), so that the samples crowd where the coarse pass found surfaces."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
         order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
-        return subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
+        u_start, u_end, valid = subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
+        if not self.importance_samples or not valid.any():
+            return u_start, u_end, valid
+        with torch.no_grad():
+            ray_id = torch.nonzero(valid)[:, 0]
+            flat_rays = (rays[0][ray_id], rays[1][ray_id])
+            u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
+            sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
+            delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
+            w = compositing_weights(sigma, delta)
+        cuts = importance_cuts(u_start, u_end, valid, w, self.importance_samples, randomized, generator)
+        return split_at(u_start, u_end, valid, cuts)
 
     def render_rays(
         self, origins, dirs, ratio=None, shutter=None, randomized: bool = False, generator=None
@@ -61,7 +77,7 @@ class RadianceModel(torch.nn.Module):
         Randomized: one uniform point per fine interval (stratified), else midpoints."""
         n, device = len(origins), origins.device
         rays = self.space.prepare(origins, dirs)
-        u_start, u_end, valid = self.fine_samples(rays, n, device)
+        u_start, u_end, valid = self.fine_samples(rays, n, device, randomized, generator)
         ray_id = torch.nonzero(valid)[:, 0]
         u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
         # Drawn on the generator's device (the trainer's is a CPU one), then moved: same stream on any device.

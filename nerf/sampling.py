@@ -104,3 +104,44 @@ def subdivide(order, valid, n_coarse: int, m: int):
     valid = valid[..., None].expand(-1, -1, m)
     start, valid = start.flatten(1), valid.flatten(1)
     return start, start + 1.0 / (n_coarse * m), valid
+
+
+def importance_cuts(u_start, u_end, valid, w, n: int, randomized: bool = True, generator=None, padding: float = 0.01):
+    """`n` positions per ray drawn from the piecewise-constant density of the coarse weights
+    `w` over the kept intervals (NeRF's hierarchical sampling, eq. 5, by inverse transform):
+    interval j holds probability (w_j + padding·Δ_j/ΣΔ) / Σ(…), uniform inside it, so a ray
+    whose weights are all 0 is sampled uniformly over its kept length. Stratified (one uniform
+    draw per 1/n of the CDF) when `randomized`, else at the strata's midpoints. Returns (B, n)
+    sorted along each ray."""
+    length = (u_end - u_start) * valid
+    mass = w * valid + padding * length / length.sum(-1, keepdim=True).clamp_min(1e-12)
+    cdf = torch.cumsum(mass, -1)
+    cdf = cdf / cdf[:, -1:].clamp_min(1e-12)
+    b = len(w)
+    if randomized:
+        offset = torch.rand(b, n, generator=generator).to(w.device)
+    else:
+        offset = torch.full((b, n), 0.5, device=w.device)
+    q = (torch.arange(n, device=w.device) + offset) / n
+    j = torch.searchsorted(cdf.contiguous(), q.contiguous(), right=True).clamp_max(w.shape[1] - 1)
+    below = torch.where(j > 0, cdf.gather(1, (j - 1).clamp_min(0)), torch.zeros_like(q))
+    frac = ((q - below) / (cdf.gather(1, j) - below).clamp_min(1e-12)).clamp(0, 1)
+    return u_start.gather(1, j) + frac * (u_end.gather(1, j) - u_start.gather(1, j))
+
+
+def split_at(u_start, u_end, valid, cuts):
+    """The kept intervals (B, K) split at `cuts` (B, n), positions inside them: returns the
+    sub-intervals' u_start, u_end and valid, (B, K + n) each, sorted along each ray, with the
+    zero-length pieces and the gaps between non-adjacent kept intervals marked invalid."""
+    big = torch.finfo(u_start.dtype).max
+    ends = torch.where(valid, u_end, torch.full_like(u_end, big))
+    starts = torch.where(valid, u_start, torch.full_like(u_start, big))
+    edges = torch.sort(torch.cat([starts, ends, cuts], -1), -1).values
+    lo, hi = edges[:, :-1], edges[:, 1:]
+    # A piece is kept when its midpoint lies inside a kept interval (the one starting at or before it).
+    mid = 0.5 * (lo + hi)
+    owner = (torch.searchsorted(starts.contiguous(), mid.contiguous(), right=True) - 1).clamp_min(0)
+    inside = (mid >= starts.gather(1, owner)) & (mid < ends.gather(1, owner))
+    keep = inside & (hi > lo) & (hi < big)
+    order, kept = pack(keep)
+    return lo.gather(1, order), hi.gather(1, order), kept

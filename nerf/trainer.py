@@ -40,7 +40,7 @@ from pathlib import Path
 import torch
 
 from nerf import distributed, losses
-from nerf.config import TrainConfig
+from nerf.config import REGULARISER_WEIGHTS, TrainConfig
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
@@ -169,8 +169,10 @@ def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
+    """The regulariser's weight at training progress `p` (its mode's default when unset)."""
     ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
-    return cfg.regulariser_weight * ramp
+    weight = REGULARISER_WEIGHTS[cfg.mode] if cfg.regulariser_weight is None else cfg.regulariser_weight
+    return weight * ramp
 
 
 def grid_penalty(cfg: TrainConfig, field_, generator=None):
@@ -200,7 +202,7 @@ def build_model(
     field_ = make_field(tuple(resolution), generator=generator, **options)
     exposure = ExposureCorrection(n_shutters, reference_shutter) if n_shutters > 1 and cfg.mode == "raw" else None
     occupancy = OccupancyGrid(cfg.occupancy_resolution, cfg.occupancy_alpha)
-    return RadianceModel(space, field_, occupancy, exposure, cfg.samples_per_ray).to(cfg.device)
+    return RadianceModel(space, field_, occupancy, exposure, cfg.samples_per_ray, cfg.importance_samples).to(cfg.device)
 
 
 def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
@@ -575,7 +577,7 @@ def train(
                 jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
             out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
             loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
-            if regulariser is not None and cfg.regulariser_weight > 0:
+            if regulariser is not None and regulariser_weight(cfg, p) > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
             loss = loss + grid_penalty(cfg, model.field, generator)
             optimizer.zero_grad()

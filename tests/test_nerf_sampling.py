@@ -2,7 +2,7 @@
 
 import torch
 
-from nerf.sampling import OccupancyGrid, cell_index, pack, stratified, subdivide
+from nerf.sampling import OccupancyGrid, cell_index, importance_cuts, pack, split_at, stratified, subdivide
 
 
 def test_stratified_intervals_cover_the_ray_and_hold_their_points():
@@ -59,3 +59,46 @@ def test_occupancy_update_marks_dense_cells_only():
     for _ in range(12):
         grid.update(lambda p: torch.zeros(len(p)), step=0.01)
     assert float(grid.density.max()) < 100 * 0.5**11 and not bool((grid.occupied & ~before).any())
+
+
+def kept_intervals(keep):
+    """The coarse intervals of a (B, n) keep mask, packed, one fine interval each."""
+    order, valid = pack(torch.as_tensor(keep, dtype=torch.bool))
+    return subdivide(order, valid, len(keep[0]), 1)
+
+
+def test_importance_cuts_follow_the_weights():
+    u0, u1, valid = kept_intervals([[1, 1, 0, 1, 0, 0, 1, 1], [0, 0, 0, 0, 0, 0, 0, 0], [1] * 8])
+    w = torch.zeros(u0.shape)
+    w[0, 2], w[2, 1], w[2, 5] = 0.8, 0.3, 0.1  # row 0: the third kept interval, [0.375, 0.5]
+    n, padding = 400, 0.01
+    cuts = importance_cuts(u0, u1, valid, w, n, randomized=False, padding=padding)
+    assert bool((cuts[:, 1:] >= cuts[:, :-1]).all())
+    for r in (0, 2):
+        length = (u1[r] - u0[r]) * valid[r]
+        mass = w[r] * valid[r] + padding * length / length.sum()
+        expected = n * mass / mass.sum()  # the independent count: n × each interval's probability
+        counts = torch.tensor([((cuts[r] >= a) & (cuts[r] < b)).sum() for a, b in zip(u0[r], u1[r])])
+        assert bool(((counts - expected).abs() <= 1.0).all()), (counts, expected)
+    # No weight at all: uniform over the kept length (stratified midpoints of the CDF).
+    cuts = importance_cuts(u0[2:], u1[2:], valid[2:], torch.zeros(1, 8), 4, randomized=False)
+    torch.testing.assert_close(cuts, torch.tensor([[0.125, 0.375, 0.625, 0.875]]))
+
+
+def test_split_at_tiles_the_kept_intervals_exactly():
+    g = torch.Generator().manual_seed(1)
+    keep = torch.rand(6, 16, generator=g) > 0.5
+    keep[0] = False
+    u0, u1, valid = kept_intervals(keep)
+    w = torch.rand(u0.shape, generator=g) * valid
+    cuts = importance_cuts(u0, u1, valid, w, 12, randomized=True, generator=g)
+    a, b, kept = split_at(u0, u1, valid, cuts)
+    assert a.shape[1] <= u0.shape[1] + 12
+    torch.testing.assert_close(((b - a) * kept).sum(-1), ((u1 - u0) * valid).sum(-1))
+    for r in range(6):
+        pieces = [(x, y) for x, y, k in zip(a[r].tolist(), b[r].tolist(), kept[r].tolist()) if k]
+        assert all(y > x for x, y in pieces)
+        assert all(p[1] <= q[0] for p, q in zip(pieces, pieces[1:]))  # sorted, not overlapping
+        coarse = (torch.tensor([0.5 * (x + y) for x, y in pieces]) * 16).floor().long()
+        assert bool(keep[r][coarse].all())  # every piece lies in a kept coarse interval
+        assert int(keep[r].sum()) <= len(pieces) <= int(keep[r].sum()) + 12 * bool(keep[r].any())

@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from nerf.config import EPSILON, POWER, TrainConfig
+from nerf.config import EPSILON, POWER, REGULARISER_WEIGHTS, TrainConfig
 from rawtool import locks
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
@@ -91,8 +91,10 @@ class TrainOptions(Options):
         "Weight regulariser (supplement §3.2).",
         choices=("weight_variance", "distortion", "none"),
     )
-    regulariser_weight: float = option(
-        TrainConfig.regulariser_weight, "Its weight relative to the rendering loss.", min=0
+    regulariser_weight: float | None = option(
+        TrainConfig.regulariser_weight,
+        "Its weight relative to the rendering loss [default: 0.1 raw, 0.01 ldr, whose sRGB loss is ~10× smaller].",
+        min=0,
     )
     regulariser_anneal: float = option(
         TrainConfig.regulariser_anneal,
@@ -203,6 +205,17 @@ def bayer_mask_reason(mode: str, linear: bool) -> str:
     if mode == "ldr":
         return "LDR baseline on sRGB images"
     return "linear DNG: all three channels measured" if linear else "loss on the measured CFA channel only (§6.2)"
+
+
+def regulariser_reason(cfg: TrainConfig, opts: TrainOptions) -> str:
+    if cfg.regulariser == "none":
+        return "no weight regulariser (--regulariser none)"
+    if opts.regulariser_weight is not None:
+        return f"{cfg.regulariser}, weight {opts.regulariser_weight:g} (--regulariser-weight)"
+    return (
+        f"{cfg.regulariser}, weight {REGULARISER_WEIGHTS[cfg.mode]:g}, the {cfg.mode} mode's default: relative to "
+        "its rendering loss (RawNeRF's reweighted L2 ~10× the LDR baseline's sRGB L2)"
+    )
 
 
 def saturation_reason(saturated: int) -> str:
@@ -455,6 +468,8 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
             {"colour": list(cfg.resolution), "density_ratio": cfg.field_options.get("density_ratio")},
             field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight),
         )
+        weight = trainer.regulariser_weight(cfg, 1.0)
+        wr.decide("regulariser", {"kind": cfg.regulariser, "weight": weight}, regulariser_reason(cfg, opts))
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
         wr.decide("ranks", world, ranks_reason(world, opts.device))
         width, height = data.cameras.width, data.cameras.height
