@@ -33,7 +33,7 @@ SCENES = {
     "fern-clean": ("llff_fern/images_8", {"noise": False}, ("raw",), None),
     "castle-dark": ("sceaux_castle/images", {**DARK, "downscale": 6}, ("raw", "ldr"), 8.0),
     "castle-clean": ("sceaux_castle/images", {"noise": False, "downscale": 6}, ("raw",), None),
-    "monstree-dark": ("monstree", {**DARK, "downscale": 8}, ("raw", "ldr"), 6.0),
+    "monstree-dark": ("monstree", {**DARK, "downscale": 8, "orientation": "stored"}, ("raw", "ldr"), 6.0),
     "360": (None, {"preset": "360", "true_poses": True}, ("raw", "ldr"), 3.0),
 }
 CHECKPOINTS = (30, 60, 120, 180)

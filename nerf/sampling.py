@@ -132,7 +132,8 @@ def importance_cuts(u_start, u_end, valid, w, n: int, randomized: bool = True, g
 def split_at(u_start, u_end, valid, cuts):
     """The kept intervals (B, K) split at `cuts` (B, n), positions inside them: returns the
     sub-intervals' u_start, u_end and valid, (B, K + n) each, sorted along each ray, with the
-    zero-length pieces and the gaps between non-adjacent kept intervals marked invalid."""
+    zero-length pieces and the gaps between non-adjacent kept intervals marked invalid (and
+    set to the empty interval [1, 1], as every padding entry)."""
     big = torch.finfo(u_start.dtype).max
     ends = torch.where(valid, u_end, torch.full_like(u_end, big))
     starts = torch.where(valid, u_start, torch.full_like(u_start, big))
@@ -144,4 +145,5 @@ def split_at(u_start, u_end, valid, cuts):
     inside = (mid >= starts.gather(1, owner)) & (mid < ends.gather(1, owner))
     keep = inside & (hi > lo) & (hi < big)
     order, kept = pack(keep)
-    return lo.gather(1, order), hi.gather(1, order), kept
+    one = torch.ones_like(kept, dtype=lo.dtype)  # padding: empty intervals at the far end, finite
+    return torch.where(kept, lo.gather(1, order), one), torch.where(kept, hi.gather(1, order), one), kept

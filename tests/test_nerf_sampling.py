@@ -95,6 +95,7 @@ def test_split_at_tiles_the_kept_intervals_exactly():
     a, b, kept = split_at(u0, u1, valid, cuts)
     assert a.shape[1] <= u0.shape[1] + 12
     torch.testing.assert_close(((b - a) * kept).sum(-1), ((u1 - u0) * valid).sum(-1))
+    assert bool(torch.isfinite(a).all() & torch.isfinite(b).all())  # padding too: 0 · padding must stay 0
     for r in range(6):
         pieces = [(x, y) for x, y, k in zip(a[r].tolist(), b[r].tolist(), kept[r].tolist()) if k]
         assert all(y > x for x, y in pieces)
