@@ -103,3 +103,51 @@ def test_split_at_tiles_the_kept_intervals_exactly():
         coarse = (torch.tensor([0.5 * (x + y) for x, y in pieces]) * 16).floor().long()
         assert bool(keep[r][coarse].all())  # every piece lies in a kept coarse interval
         assert int(keep[r].sum()) <= len(pieces) <= int(keep[r].sum()) + 12 * bool(keep[r].any())
+
+
+class LineSpace:
+    """A test ray space: field coordinates o + u·d, intervals of length Δu·|d|, depth u."""
+
+    def prepare(self, origins, dirs):
+        return origins, dirs
+
+    def points(self, rays, u):
+        return rays[0][:, None, :] + u[..., None] * rays[1][:, None, :]
+
+    def lengths(self, rays, u_start, u_end):
+        return (u_end - u_start) * rays[1].norm(dim=-1, keepdim=True)
+
+    def nominal_length(self, n_samples):
+        return 2.0 / n_samples
+
+
+class HalfSpace(torch.nn.Module):
+    """Opaque (σ = 10⁴) beyond the plane z = z_s of the cube, empty before it; grey."""
+
+    def __init__(self, z_s):
+        super().__init__()
+        self.z_s = z_s
+
+    def density(self, points):
+        return torch.where(points[:, 2] >= self.z_s, 1e4, 0.0)
+
+    def colour(self, points, dirs):
+        return torch.full((len(points), 3), 0.5)
+
+
+def test_importance_samples_find_a_surface_inside_a_coarse_interval():
+    from nerf.model import RadianceModel
+
+    n_coarse = 16
+    u_s = (5 + 0.25) / n_coarse  # a quarter into coarse interval 5: its midpoint is inside the surface
+    origins = torch.tensor([[0.0, 0.0, -1.0]]).expand(4, 3)
+    dirs = torch.tensor([[0.0, 0.0, 2.0]]).expand(4, 3)
+    errors = {}
+    for n in (0, 32):
+        model = RadianceModel(LineSpace(), HalfSpace(-1 + 2 * u_s), OccupancyGrid((16, 16, 16)), None, 16, n)
+        out = model.render_rays(origins, dirs)
+        assert bool(torch.isfinite(out.depth).all() & torch.isfinite(out.w).all())
+        torch.testing.assert_close(out.opacity, torch.ones(4))
+        errors[n] = float((out.depth - u_s).abs().max())
+    assert abs(errors[0] - 0.25 / n_coarse) < 1e-6  # the coarse interval's midpoint
+    assert errors[32] < 0.05 / n_coarse  # within the fine piece, ~1/32 of the coarse interval
