@@ -303,13 +303,19 @@ class ContractedSpace:
         }
 
 
-def contracted_space_for(cameras: Cameras, t_near: float = 0.05) -> ContractedSpace:
+def contracted_space_for(
+    cameras: Cameras, near: float | None = None, far: float | None = None, t_near: float = 0.05
+) -> ContractedSpace:
     """Centre at the mean camera centre, radius the farthest camera's distance from it (so the
-    cameras sit inside the uncontracted unit ball, as in mip-NeRF 360)."""
+    cameras sit inside the uncontracted unit ball, as in mip-NeRF 360). Rays run between the
+    scene's `near` and `far` bounds (world units) when given, else from `t_near` normalised
+    units to infinity: nothing lies closer to a camera than `near`, so no density there may
+    explain one view alone (a floater), and no sample is spent beyond `far`."""
     centres = cameras.c2w[:, :3, 3]
     centre = centres.mean(0)
     radius = float((centres - centre).norm(dim=-1).max().clamp_min(1e-6))
-    return ContractedSpace(centre, radius, t_near)
+    t0 = t_near if near is None else near / radius
+    return ContractedSpace(centre, radius, t0) if far is None else ContractedSpace(centre, radius, t0, far / radius)
 
 
 def space_from_dict(d: dict):

@@ -194,3 +194,13 @@ def test_average_pose_and_space_round_trip():
     assert again.to_dict() == ndc.to_dict()
     c = ContractedSpace(torch.tensor([1.0, 2.0, 3.0]), 2.5, 0.1)
     assert space_from_dict(c.to_dict()).to_dict() == c.to_dict()
+
+
+def test_contracted_space_runs_between_the_scene_bounds():
+    rng = np.random.default_rng(1)
+    cams = random_cameras(rng, 6, "SIMPLE_RADIAL")
+    space = contracted_space_for(cams, near=0.3, far=40.0)
+    ray = space.prepare(cams.c2w[:1, :3, 3], torch.tensor([[0.3, -0.2, 1.0]]))
+    depth = space.depth(ray, torch.tensor([[0.0, 1.0]]))
+    torch.testing.assert_close(depth, torch.tensor([[0.3, 40.0]]), rtol=1e-4, atol=0)  # world units along the ray
+    assert contracted_space_for(cams).t_far == ContractedSpace(space.centre, space.radius, 0.05).t_far  # unbounded

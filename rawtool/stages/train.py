@@ -340,7 +340,9 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         targets = torch.stack(srgb)
 
     space = (
-        ndc_space_for(cameras, views.near, views.far) if views.layout == "forward" else contracted_space_for(cameras)
+        ndc_space_for(cameras, views.near, views.far)
+        if views.layout == "forward"
+        else contracted_space_for(cameras, views.near, views.far)
     )
     mask = training_mask(h, w, opts.border, sat if bool(sat.any()) else None)
     sel = torch.tensor(train_idx)
