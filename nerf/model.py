@@ -51,15 +51,17 @@ class RadianceModel(torch.nn.Module):
         return self.n_coarse * math.ceil(self.samples_per_ray / self.n_coarse)
 
     def fine_samples(self, rays, n_rays: int, device, randomized: bool = False, generator=None):
-        """Fine intervals (B, K) inside the occupied coarse intervals, and their validity; with
-        `importance_samples` = n, those intervals are then split at n points drawn from their
-        compositing weights (`sampling.importance_cuts`, density at their midpoints, no
-        gradient), so that the samples crowd where the coarse pass found surfaces."""
+        """Fine intervals (B, K) inside the occupied coarse intervals, their validity, and which
+        of them light may reach (None: not known yet). With `importance_samples` = n, those
+        intervals are then split at n points drawn from their compositing weights
+        (`sampling.importance_cuts`, density at their midpoints, no gradient), so that the
+        samples crowd where the coarse pass found surfaces; a piece is reached when the start
+        of its interval is (transmittance above TRANSMITTANCE_THRESHOLD)."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
         order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
         u_start, u_end, valid = subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
         if not self.importance_samples or not valid.any():
-            return u_start, u_end, valid
+            return u_start, u_end, valid, None
         with torch.no_grad():
             ray_id = torch.nonzero(valid)[:, 0]
             flat_rays = (rays[0][ray_id], rays[1][ray_id])
@@ -67,8 +69,10 @@ class RadianceModel(torch.nn.Module):
             sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
             delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
             w = compositing_weights(sigma, delta)
+            reached = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
         cuts = importance_cuts(u_start, u_end, valid, w, self.importance_samples, randomized, generator)
-        return split_at(u_start, u_end, valid, cuts)
+        u_start, u_end, valid, owner = split_at(u_start, u_end, valid, cuts)
+        return u_start, u_end, valid, reached.gather(1, owner)
 
     def render_rays(
         self, origins, dirs, ratio=None, shutter=None, randomized: bool = False, generator=None
@@ -77,7 +81,7 @@ class RadianceModel(torch.nn.Module):
         Randomized: one uniform point per fine interval (stratified), else midpoints."""
         n, device = len(origins), origins.device
         rays = self.space.prepare(origins, dirs)
-        u_start, u_end, valid = self.fine_samples(rays, n, device, randomized, generator)
+        u_start, u_end, valid, alive = self.fine_samples(rays, n, device, randomized, generator)
         ray_id = torch.nonzero(valid)[:, 0]
         u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
         # Drawn on the generator's device (the trainer's is a CPU one), then moved: same stream on any device.
@@ -85,9 +89,10 @@ class RadianceModel(torch.nn.Module):
         flat_rays = (rays[0][ray_id], rays[1][ray_id])
         points = self.space.points(flat_rays, u0 + frac * (u1 - u0))[:, 0]
         delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
-        with torch.no_grad():
-            sigma = self.padded(self.field.density(points), valid)
-            alive = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
+        if alive is None or not torch.is_grad_enabled():
+            with torch.no_grad():
+                sigma = self.padded(self.field.density(points), valid)
+                alive = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
         if torch.is_grad_enabled():
             # Second pass, with gradients, only where light still arrives (early ray termination).
             alive_flat = alive[valid]

@@ -131,7 +131,8 @@ def importance_cuts(u_start, u_end, valid, w, n: int, randomized: bool = True, g
 
 def split_at(u_start, u_end, valid, cuts):
     """The kept intervals (B, K) split at `cuts` (B, n), positions inside them: returns the
-    sub-intervals' u_start, u_end and valid, (B, K + n) each, sorted along each ray, with the
+    sub-intervals' u_start, u_end, valid and the index (into K) of the interval each lies in,
+    (B, ≤ K + n) each, sorted along each ray, with the
     zero-length pieces and the gaps between non-adjacent kept intervals marked invalid (and
     set to the empty interval [1, 1], as every padding entry)."""
     big = torch.finfo(u_start.dtype).max
@@ -146,4 +147,5 @@ def split_at(u_start, u_end, valid, cuts):
     keep = inside & (hi > lo) & (hi < big)
     order, kept = pack(keep)
     one = torch.ones_like(kept, dtype=lo.dtype)  # padding: empty intervals at the far end, finite
-    return torch.where(kept, lo.gather(1, order), one), torch.where(kept, hi.gather(1, order), one), kept
+    lo, hi = torch.where(kept, lo.gather(1, order), one), torch.where(kept, hi.gather(1, order), one)
+    return lo, hi, kept, owner.gather(1, order)

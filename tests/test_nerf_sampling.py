@@ -92,10 +92,11 @@ def test_split_at_tiles_the_kept_intervals_exactly():
     u0, u1, valid = kept_intervals(keep)
     w = torch.rand(u0.shape, generator=g) * valid
     cuts = importance_cuts(u0, u1, valid, w, 12, randomized=True, generator=g)
-    a, b, kept = split_at(u0, u1, valid, cuts)
+    a, b, kept, owner = split_at(u0, u1, valid, cuts)
     assert a.shape[1] <= u0.shape[1] + 12
     torch.testing.assert_close(((b - a) * kept).sum(-1), ((u1 - u0) * valid).sum(-1))
     assert bool(torch.isfinite(a).all() & torch.isfinite(b).all())  # padding too: 0 · padding must stay 0
+    assert bool(((u0.gather(1, owner) <= a) & (b <= u1.gather(1, owner)) | ~kept).all())  # each piece's interval
     for r in range(6):
         pieces = [(x, y) for x, y, k in zip(a[r].tolist(), b[r].tolist(), kept[r].tolist()) if k]
         assert all(y > x for x, y in pieces)
@@ -149,5 +150,7 @@ def test_importance_samples_find_a_surface_inside_a_coarse_interval():
         assert bool(torch.isfinite(out.depth).all() & torch.isfinite(out.w).all())
         torch.testing.assert_close(out.opacity, torch.ones(4))
         errors[n] = float((out.depth - u_s).abs().max())
+        with torch.no_grad():  # rendering (every sample's density) agrees with training (reached ones only)
+            torch.testing.assert_close(model.render_rays(origins, dirs).depth, out.depth)
     assert abs(errors[0] - 0.25 / n_coarse) < 1e-6  # the coarse interval's midpoint
     assert errors[32] < 0.05 / n_coarse  # within the fine piece, ~1/32 of the coarse interval
