@@ -304,18 +304,26 @@ class ContractedSpace:
 
 
 def contracted_space_for(
-    cameras: Cameras, near: float | None = None, far: float | None = None, t_near: float = 0.05
+    cameras: Cameras, near: float | None = None, far: float | None = None, centre=None, t_near: float = 0.05
 ) -> ContractedSpace:
-    """Centre at the mean camera centre, radius the farthest camera's distance from it (so the
-    cameras sit inside the uncontracted unit ball, as in mip-NeRF 360). Rays run between the
-    scene's `near` and `far` bounds (world units) when given, else from `t_near` normalised
-    units to infinity: nothing lies closer to a camera than `near`, so no density there may
-    explain one view alone (a floater), and no sample is spent beyond `far`."""
+    """Centre at `centre` (world (3,); default the mean camera centre), radius the farthest
+    camera's distance from it (so the cameras sit inside the uncontracted unit ball, as in
+    mip-NeRF 360). Rays run between the scene's `near` and `far` bounds (world units) when
+    given, else from `t_near` normalised units to infinity: nothing lies closer to a camera
+    than `near`, so no density there may explain one view alone (a floater), and no sample is
+    spent beyond `far`. The bounds are z-depths: `far` is stretched to the distance along the
+    most oblique ray (an image corner), `near` is a distance already."""
     centres = cameras.c2w[:, :3, 3]
-    centre = centres.mean(0)
+    centre = centres.mean(0) if centre is None else torch.as_tensor(centre, dtype=centres.dtype)
     radius = float((centres - centre).norm(dim=-1).max().clamp_min(1e-6))
     t0 = t_near if near is None else near / radius
-    return ContractedSpace(centre, radius, t0) if far is None else ContractedSpace(centre, radius, t0, far / radius)
+    if far is None:
+        return ContractedSpace(centre, radius, t0)
+    fx, fy, cx, cy = cameras.intrinsics.unbind(-1)
+    half_x = torch.maximum(cx, cameras.width - cx) / fx
+    half_y = torch.maximum(cy, cameras.height - cy) / fy
+    stretch = float((1 + half_x**2 + half_y**2).sqrt().max())
+    return ContractedSpace(centre, radius, t0, far * stretch / radius)
 
 
 def space_from_dict(d: dict):

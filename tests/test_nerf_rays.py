@@ -201,6 +201,8 @@ def test_contracted_space_runs_between_the_scene_bounds():
     cams = random_cameras(rng, 6, "SIMPLE_RADIAL")
     space = contracted_space_for(cams, near=0.3, far=40.0)
     ray = space.prepare(cams.c2w[:1, :3, 3], torch.tensor([[0.3, -0.2, 1.0]]))
-    depth = space.depth(ray, torch.tensor([[0.0, 1.0]]))
-    torch.testing.assert_close(depth, torch.tensor([[0.3, 40.0]]), rtol=1e-4, atol=0)  # world units along the ray
+    depth = space.depth(ray, torch.tensor([[0.0, 1.0]]))  # world distances along the ray
+    fx, fy, cx, cy = cams.intrinsics[0].tolist()  # random_cameras: one shared camera
+    corner = math.sqrt(1 + (max(cx, cams.width - cx) / fx) ** 2 + (max(cy, cams.height - cy) / fy) ** 2)
+    torch.testing.assert_close(depth, torch.tensor([[0.3, 40.0 * corner]]), rtol=1e-4, atol=0)
     assert contracted_space_for(cams).t_far == ContractedSpace(space.centre, space.radius, 0.05).t_far  # unbounded

@@ -310,6 +310,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from nerf.losses import training_mask
     from nerf.rays import contracted_space_for, ndc_space_for
     from nerf.views import render_view, resize_cameras
+    from rawtool.geometry import focus_point
     from rawtool.raw.align import aligned_srgb, psnr, ssim
     from rawtool.raw.cfa import demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
@@ -339,11 +340,10 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
             srgb.append(image)
         targets = torch.stack(srgb)
 
-    space = (
-        ndc_space_for(cameras, views.near, views.far)
-        if views.layout == "forward"
-        else contracted_space_for(cameras, views.near, views.far)
-    )
+    if views.layout == "forward":
+        space = ndc_space_for(cameras, views.near, views.far)
+    else:  # centred on the cameras' focus point, as `bounds` normalises 360° scenes
+        space = contracted_space_for(cameras, views.near, views.far, focus_point(cameras.c2w.numpy()))
     mask = training_mask(h, w, opts.border, sat if bool(sat.any()) else None)
     sel = torch.tensor(train_idx)
     data = trainer.TrainData(
