@@ -7,6 +7,9 @@ from dataclasses import field as dataclass_field
 # ε and p of the reweighted loss's weight (sg(ŷ) + ε)^-p (supplement eq. 18).
 EPSILON = 1e-3
 POWER = 1.0
+# The raw mode's rendering losses (`nerf.losses.rgb_loss`): the reweighted L2 of eq. 3 and the
+# alternatives of supplement §3.3.
+RGB_LOSSES = ("reweighted_l2", "reweighted_l1", "l2", "l1", "log_l2", "srgb_l2", "nll")
 
 
 @dataclass
@@ -19,6 +22,8 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
+    loss: str = "reweighted_l2"  # raw mode's rendering loss, one of RGB_LOSSES (ldr: always plain L2)
+    noise: tuple = ()  # (shot, read) of the data, normalised raw units: the "nll" loss's noise model
     epsilon: float = EPSILON
     power: float = POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"

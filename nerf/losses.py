@@ -11,7 +11,7 @@ normalises by the mask sum); regularisers are means over rays.
 
 import torch
 
-from nerf.config import EPSILON, POWER
+from nerf.config import EPSILON, POWER, RGB_LOSSES
 from nerf.fields.interp import gather_rows
 
 # Floor of the loss weight's denominator: keeps ε → 0 with ŷ → 0 finite (1e-8 ≪ any ε used).
@@ -38,6 +38,71 @@ def reweighted_l2(pred, target, mask, epsilon: float = EPSILON, power: float = P
 def l2(pred, target, mask):
     """Plain L2 (the LDR NeRF baseline's loss on tonemapped sRGB targets)."""
     return masked_mean((pred - target).square(), mask)
+
+
+def reweighted_l1(pred, target, mask, epsilon: float = EPSILON, power: float = POWER):
+    """§3.3's reweighted L1: mean over the mask of |ŷ - y| / (sg(ŷ) + ε)^p (eq. 18's weight)."""
+    denom = (pred.detach().clamp_min(0) + epsilon).clamp_min(MIN_DENOMINATOR)
+    return masked_mean((pred - target).abs() / denom.pow(power), mask)
+
+
+def l1(pred, target, mask):
+    """Plain L1: mean over the mask of |ŷ - y|."""
+    return masked_mean((pred - target).abs(), mask)
+
+
+def log_l2(pred, target, mask, epsilon: float = EPSILON):
+    """The log tone curve applied before L2 (§3.3, eq. 1 with ψ(z) = log(z + ε)):
+    mean over the mask of [log(ŷ + ε) - log(y + ε)]², both arguments floored at
+    MIN_DENOMINATOR (noisy raw targets go below -ε, where the log is undefined)."""
+    a = (pred + epsilon).clamp_min(MIN_DENOMINATOR).log()
+    b = (target + epsilon).clamp_min(MIN_DENOMINATOR).log()
+    return masked_mean((a - b).square(), mask)
+
+
+# sRGB's linear segment ends at this value (eq. 21).
+SRGB_KNEE = 0.0031308
+
+
+def srgb_unclipped(z):
+    """The sRGB curve of eq. 21 without its clip to [0, 1] (§3.3): 12.92 z at and below the
+    knee (negative values included), 1.055 z^(1/2.4) - 0.055 above it (beyond 1 too)."""
+    power = 1.055 * z.clamp_min(SRGB_KNEE).pow(1 / 2.4) - 0.055
+    return torch.where(z <= SRGB_KNEE, 12.92 * z, power)
+
+
+def srgb_l2(pred, target, mask):
+    """L2 between the unclipped sRGB curves of prediction and target (§3.3)."""
+    return masked_mean((srgb_unclipped(pred) - srgb_unclipped(target)).square(), mask)
+
+
+def noise_nll(pred, target, mask, shot: float, read: float):
+    """Negative log-likelihood of the camera's noise model (§3.3), y ~ N(ŷ, σ²(ŷ)) with
+    σ²(ŷ) = shot · max(ŷ, 0) + read (the DNG NoiseProfile, normalised raw units): mean over
+    the mask of ½ [(ŷ - y)² / σ² + log σ²] (the constant ½ log 2π left out). σ² is floored
+    at MIN_DENOMINATOR and keeps its gradient (the full likelihood, not a reweighting)."""
+    var = (shot * pred.clamp_min(0) + read).clamp_min(MIN_DENOMINATOR)
+    return masked_mean(0.5 * ((pred - target).square() / var + var.log()), mask)
+
+
+def rgb_loss(name: str, epsilon: float = EPSILON, power: float = POWER, noise=None):
+    """The rendering loss `name` (one of RGB_LOSSES) as a function (pred, target, mask);
+    `noise` (shot, read) is required by "nll"."""
+    if name == "reweighted_l2":
+        return lambda y, t, m: reweighted_l2(y, t, m, epsilon, power)
+    if name == "reweighted_l1":
+        return lambda y, t, m: reweighted_l1(y, t, m, epsilon, power)
+    if name == "log_l2":
+        return lambda y, t, m: log_l2(y, t, m, epsilon)
+    if name == "nll":
+        if not noise:
+            raise ValueError("the nll loss needs the noise model's (shot, read)")
+        shot, read = (float(v) for v in noise)
+        return lambda y, t, m: noise_nll(y, t, m, shot, read)
+    plain = {"l2": l2, "l1": l1, "srgb_l2": srgb_l2}
+    if name not in plain:
+        raise ValueError(f"unknown loss {name!r}; one of {', '.join(RGB_LOSSES)}")
+    return plain[name]
 
 
 def bayer_one_hot(pattern, row, col):

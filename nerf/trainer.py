@@ -519,7 +519,7 @@ def train(
         totals = {"loss": 0.0, "mse": 0.0, "samples": 0.0, "count": 0}
         log = MetricsLog(out_dir / METRICS, [])
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
-    rgb_loss = losses.reweighted_l2 if cfg.mode == "raw" else (lambda y, t, m, **_: losses.l2(y, t, m))
+    rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
     last_eval = last_ckpt = seconds
 
     def checkpoint():
@@ -574,7 +574,7 @@ def train(
             if world > 1:
                 jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
             out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
-            loss = rgb_loss(out.rgb, target, mask, epsilon=cfg.epsilon, power=cfg.power)
+            loss = rgb_loss(out.rgb, target, mask)
             if regulariser is not None and cfg.regulariser_weight > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
             loss = loss + grid_penalty(cfg, model.field, generator)

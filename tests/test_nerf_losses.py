@@ -23,13 +23,18 @@ import numpy as np
 import pytest
 import torch
 
+from nerf.config import RGB_LOSSES
 from nerf.losses import (
     bayer_one_hot,
     border_mask,
     distortion,
     l2,
     masked_mean,
+    noise_nll,
+    reweighted_l1,
     reweighted_l2,
+    rgb_loss,
+    srgb_unclipped,
     training_mask,
     weight_variance,
 )
@@ -156,3 +161,89 @@ def test_regularisers_are_finite_for_empty_and_opaque_rays():
         out = fn(w, t0, t1).sum()
         out.backward()
         assert math.isfinite(float(out.detach())) and bool(torch.isfinite(w.grad).all())
+
+
+# -- §3.3's alternative losses against their formulas, written out in numpy (float64) --------
+
+
+def _case(seed=1, n=64):
+    g = np.random.default_rng(seed)
+    pred = g.uniform(1e-4, 0.8, (n, 3))
+    target = pred + g.normal(0, 0.05, (n, 3))  # noisy: some targets below zero
+    mask = (g.random((n, 3)) < 0.4).astype(np.float64)
+    return pred, target, mask
+
+
+def _t(x):
+    return torch.tensor(x, dtype=torch.float32)
+
+
+def _srgb(z):
+    return np.where(z <= 0.0031308, 12.92 * z, 1.055 * np.maximum(z, 0.0031308) ** (1 / 2.4) - 0.055)
+
+
+FORMULAS = {
+    "reweighted_l1": lambda p, y, e, q, s, r: np.abs(p - y) / (p + e) ** q,
+    "l2": lambda p, y, e, q, s, r: (p - y) ** 2,
+    "l1": lambda p, y, e, q, s, r: np.abs(p - y),
+    "log_l2": lambda p, y, e, q, s, r: (np.log(p + e) - np.log(np.maximum(y + e, 1e-8))) ** 2,
+    "srgb_l2": lambda p, y, e, q, s, r: (_srgb(p) - _srgb(y)) ** 2,
+    "nll": lambda p, y, e, q, s, r: 0.5 * ((p - y) ** 2 / (s * p + r) + np.log(s * p + r)),
+    "reweighted_l2": lambda p, y, e, q, s, r: ((p - y) / (p + e) ** q) ** 2,
+}
+
+
+@pytest.mark.parametrize("name", RGB_LOSSES)
+@pytest.mark.parametrize(("epsilon", "power"), [(1e-3, 1.0), (1e-2, 0.5), (1e-4, 2.0)])
+def test_loss_variants_match_their_formulas(name, epsilon, power):
+    pred, target, mask = _case()
+    shot, read = 2e-4, 3e-6
+    want = (FORMULAS[name](pred, target, epsilon, power, shot, read) * mask).sum() / mask.sum()
+    fn = rgb_loss(name, epsilon, power, (shot, read))
+    got = float(fn(_t(pred), _t(target), _t(mask)))
+    assert got == pytest.approx(want, rel=2e-4)
+
+
+def test_nll_gradient_is_the_likelihoods():
+    # d/dŷ of ½[(ŷ - y)²/σ² + log σ²] with σ² = s ŷ + r, against its derivative by hand.
+    pred, target, mask = _case(2, 16)
+    shot, read = 1e-3, 1e-5
+    x = _t(pred).requires_grad_()
+    noise_nll(x, _t(target), _t(mask), shot, read).backward()
+    var = shot * pred + read
+    d = ((pred - target) / var - 0.5 * shot * (pred - target) ** 2 / var**2 + 0.5 * shot / var) * mask / mask.sum()
+    np.testing.assert_allclose(x.grad.numpy(), d, rtol=2e-3, atol=1e-6)
+
+
+def test_reweighted_l1_gradient_is_stopped_in_the_weight():
+    pred, target, mask = _case(3, 16)
+    x = _t(pred).requires_grad_()
+    reweighted_l1(x, _t(target), _t(mask), 1e-3, 1.0).backward()
+    want = np.sign(pred - target) / (pred + 1e-3) * mask / mask.sum()
+    np.testing.assert_allclose(x.grad.numpy(), want, rtol=1e-4, atol=1e-7)
+
+
+def test_srgb_unclipped_extends_the_curve_both_ways():
+    z = torch.tensor([-0.5, -1e-3, 0.0, 0.0031308, 0.5, 1.0, 4.0])
+    out = srgb_unclipped(z)
+    np.testing.assert_allclose(out[:3].numpy(), 12.92 * z[:3].numpy(), rtol=1e-6)  # linear below zero
+    assert float(out[5]) == pytest.approx(1.0, abs=1e-6)
+    assert float(out[6]) == pytest.approx(1.055 * 4 ** (1 / 2.4) - 0.055, rel=1e-6)  # beyond 1: not clipped
+    assert torch.all(out[1:] > out[:-1])  # monotone, continuous at the knee
+    assert float(out[3]) == pytest.approx(12.92 * 0.0031308, rel=1e-4)
+
+
+@pytest.mark.parametrize("name", RGB_LOSSES)
+def test_loss_variants_stay_finite_at_extremes(name):
+    pred = torch.tensor([[1e-9, 1e4, 0.5]], requires_grad=True)
+    target = torch.tensor([[-1e3, 1e4, -0.2]])
+    loss = rgb_loss(name, 1e-3, 1.0, (1e-3, 0.0))(pred, target, torch.ones(1, 3))
+    loss.backward()
+    assert math.isfinite(float(loss.detach())) and bool(torch.isfinite(pred.grad).all())
+
+
+def test_nll_needs_a_noise_model_and_names_are_checked():
+    with pytest.raises(ValueError, match="shot, read"):
+        rgb_loss("nll")
+    with pytest.raises(ValueError, match="unknown loss"):
+        rgb_loss("huber")

@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from nerf.config import EPSILON, POWER, TrainConfig
+from nerf.config import EPSILON, POWER, RGB_LOSSES, TrainConfig
 from rawtool import locks
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
@@ -100,6 +100,13 @@ class TrainOptions(Options):
         min=0,
         max=1,
     )
+    loss: str = option(
+        TrainConfig.loss,
+        "Raw mode's rendering loss: reweighted_l2 (eq. 3, the paper's) or a §3.3 alternative: reweighted_l1, "
+        "l2, l1, log_l2 (log tone curve, then L2), srgb_l2 (unclipped sRGB curve, then L2), nll (Gaussian "
+        "likelihood of the noise model: shot/read from the DNG NoiseProfile or ingest's estimate).",
+        choices=RGB_LOSSES,
+    )
     epsilon: float = option(
         EPSILON,
         "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 suits very dark data.",
@@ -148,14 +155,17 @@ class TrainOptions(Options):
                 kind = type(getattr(TrainConfig(), key)).__name__
                 raise RawtoolError(f"--set {key}={self.trainer[key]!r}: expected {kind}, as its default")
 
-    def train_config(self, space, width: int, height: int, snr: float | None) -> TrainConfig:
+    def train_config(self, space, width: int, height: int, snr: float | None, noise=None) -> TrainConfig:
         """The trainer's configuration: these options, the field sized for the space, the image
-        and the data's signal-to-noise ratio, then the `trainer` settings."""
+        and the data's signal-to-noise ratio, the noise model's (shot, read) for the nll loss,
+        then the `trainer` settings."""
         from nerf import trainer
 
         shared = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(TrainOptions)}
         cfg = TrainConfig(**{k: getattr(self, k) for k in shared})
         cfg = replace(cfg, time_budget=self.time_budget or None)
+        if self.loss == "nll" and self.mode == "raw":
+            cfg = replace(cfg, noise=tuple(float(v) for v in noise))
         return replace(trainer.sized(cfg, *trainer.field_size(space, width, height, snr)), **self.trainer)
 
 
@@ -373,12 +383,17 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         return {"psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores]))}
 
     ingested = IngestOutput.read(scene)
+    if opts.loss == "nll" and raw_mode and not ingested.noise_profile:
+        raise RawtoolError(
+            f"{scene.root / 'ingest'}: --loss nll needs a noise model "
+            "(a DNG NoiseProfile or ingest's estimate) and ingest found none; choose another --loss"
+        )
     snr = signal_to_noise(stack[train_idx], ingested.noise_profile)
     noisy = [psnr(*aligned_srgb(noisy_rgb[i], t, raw_to_rgb)) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
         space,
-        opts.train_config(space, w, h, snr),
+        opts.train_config(space, w, h, snr, ingested.noise_profile),
         evaluate,
         names,
         train_idx,
