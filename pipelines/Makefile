@@ -18,7 +18,15 @@ TRAIN_BUDGET ?= 170
 
 BATCH_ARGS ?=
 
-.PHONY: setup demo dark batch test bench clean-demo
+.PHONY: setup demo dark batch test bench clean-demo scene-index losses
+
+# The paper's results (README "Reproducing the paper"): each target writes results/NAME/
+# (CSV, Markdown, PNG) and prints its table beside the paper's. They run at a reduced size on a
+# CPU; FULL=1 runs the paper's scale (for a GPU machine: add TRAIN_ARGS="--device cuda").
+FULL  ?=
+PAPER := PYTHONPATH=$(ROOT) $(PY) $(ROOT)/pipelines/paper
+FULL_FLAG := $(if $(FULL),--full,)
+export TRAIN_ARGS
 
 $(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
 	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
@@ -64,6 +72,15 @@ dark: setup
 ## --train.time-budget 300).
 batch: setup
 	$(RAWTOOL) batch $(SCENES) $(BATCH_ARGS)
+
+## The supplement's Table 3 for every scene folder under $(SCENES) (SCENES=DIR): camera,
+## images, size, shutter speeds, ISO, capture time, registered views, bounds, training, PSNR.
+scene-index: setup
+	$(PAPER)/scene_index.py $(SCENES)
+
+## §3.3: reweighted L2 and its (ε, p) sweep against the alternative losses, held-out PSNR by time.
+losses: setup
+	$(PAPER)/losses.py $(FULL_FLAG)
 
 ## The test suite (CI runs exactly this).
 test: setup
