@@ -18,7 +18,7 @@ TRAIN_BUDGET ?= 170
 
 BATCH_ARGS ?=
 
-.PHONY: setup demo dark batch test bench clean-demo scene-index losses
+.PHONY: setup demo dark batch test bench clean-demo scene-index losses table2
 
 # The paper's results (README "Reproducing the paper"): each target writes results/NAME/
 # (CSV, Markdown, PNG) and prints its table beside the paper's. They run at a reduced size on a
@@ -81,6 +81,11 @@ scene-index: setup
 ## §3.3: reweighted L2 and its (ε, p) sweep against the alternative losses, held-out PSNR by time.
 losses: setup
 	$(PAPER)/losses.py $(FULL_FLAG)
+
+## Table 2 (§5.3): the shutter sweep ∞ … 1/240 on the Lego-like object scene, noisy input vs LDR
+## NeRF vs RawNeRF, masked and unmasked PSNR and SSIM (∞, 1/30, 1/240 here; FULL=1: all seven).
+table2: setup
+	$(PAPER)/table2.py $(FULL_FLAG)
 
 ## The test suite (CI runs exactly this).
 test: setup

@@ -57,6 +57,7 @@ ARTIFACTS = {
         "linear": "gt/linear/{view}.exr",
         "depth": "gt/depth/{view}.exr",
         "preview": "gt/preview/{view}.png",
+        "mask": "gt/mask/{view}.png",
     },
     "ingest": {
         "bayer": "bayer.npy",

@@ -290,3 +290,37 @@ def test_make_world_is_deterministic_by_seed():
 def test_make_world_rejects_an_unknown_layout():
     with pytest.raises(ValueError, match="layout"):
         make_world("sideways")
+
+
+def test_object_layout_writes_foreground_masks(tmp_path):
+    """The "object" preset (Table 2's Lego-like scene): black beyond the objects, hemisphere
+    views, and gt/mask/*.png exactly where the clean render has light (no lens blur)."""
+    from rawtool.io.images import read_exr, read_image
+    from rawtool.scene import Scene
+    from rawtool.stages import synth
+
+    scene = Scene(tmp_path / "obj")
+    m = synth.run(scene, synth.SynthOptions(preset="object", views=3, width=48, height=48, optics_blur=0.0), False)
+    assert m["decisions"]["masks"]["value"] is True
+    for k in range(3):
+        mask = read_image(scene.artifact("synth", "mask", view=f"view_{k:03d}"))[..., 0]
+        clean, _ = read_exr(scene.artifact("synth", "linear", view=f"view_{k:03d}"))
+        assert set(np.unique(mask)) == {0.0, 1.0}  # binary; both object and background in view
+        assert 0.05 < (mask > 0).mean() < 0.9
+        assert np.all(clean[mask == 0].max(-1) < clean[mask > 0].max(-1).mean())  # background: at most a partial pixel
+        assert (clean.max(-1) == 0)[mask == 0].mean() > 0.9  # and mostly pure black
+        assert np.all(clean.max(-1)[mask > 0] > 0)  # foreground: lit (ambient light everywhere)
+    cams = json.loads(scene.artifact("synth", "cameras").read_text())
+    eyes = np.array([v["camera"]["c2w"] for v in cams["views"]])[:, :3, 3]
+    assert np.all(eyes[:, 2] > -0.2)  # the upper hemisphere around the object centre z = -0.2
+    assert np.all(np.isfinite([v["depth_range"] for v in cams["views"]]))
+
+
+def test_room_layouts_write_no_masks(tmp_path):
+    from rawtool.scene import Scene
+    from rawtool.stages import synth
+
+    scene = Scene(tmp_path / "room")
+    m = synth.run(scene, synth.SynthOptions(views=2, width=32, height=24), False)
+    assert m["decisions"]["masks"]["value"] is False
+    assert not (scene.root / "synth" / "gt" / "mask").exists()

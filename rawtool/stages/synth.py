@@ -33,7 +33,6 @@ from rawtool.raw.cfa import parse_cfa
 from rawtool.raw.noise import gaussian_blur, noise_profile
 from rawtool.raw.tonemap import linear_rgb, tonemap
 from rawtool.scene import Scene, StageWriter, sha256_file, write_json_atomic
-from rawtool.synth.cameras import forward_facing_cameras, orbit_cameras
 from rawtool.synth.render import render_view
 from rawtool.synth.unprocess import (
     Sensor,
@@ -44,7 +43,7 @@ from rawtool.synth.unprocess import (
     resize,
     srgb_decode,
 )
-from rawtool.synth.world import make_world
+from rawtool.synth.world import CAMERAS, make_world
 
 # A real camera's D65 ColorMatrix2 and its D65 illuminant A ColorMatrix1 (Canon EOS 350D DNG).
 COLOR_MATRIX_D65 = np.array([[0.6018, -0.0617, -0.0965], [-0.8645, 1.5881, 0.2975], [-0.1530, 0.1719, 0.7642]])
@@ -90,6 +89,8 @@ PRESETS = {
         jpeg_blur=1.5,
     ),
     "360": Preset(views=32, layout="360"),
+    # The supplement's Lego-like scene (§5.3): one cluster of objects on black, hemisphere views.
+    "object": Preset(views=40, width=120, height=120, layout="object"),
 }
 _PRESET = "the preset's"
 ORIENTATIONS = ("exif", "stored")
@@ -116,7 +117,9 @@ class SynthOptions(Options):
     )
     height: int | None = option(None, f"Image height in pixels [default: {_PRESET}; the photos'].", min=8)
     layout: str | None = option(
-        None, f"Forward-facing or 360° cameras [default: {_PRESET}].", choices=("forward", "360")
+        None,
+        f"Forward-facing, 360° cameras in a room, or an object on black seen from a hemisphere [default: {_PRESET}].",
+        choices=("forward", "360", "object"),
     )
     shutters: tuple[float, ...] | None = option(
         None,
@@ -291,6 +294,12 @@ def write_raw_view(
     return RawView(record, dn, mean / float(np.sqrt(sensor.shot * max(mean, 0) + sensor.read)))
 
 
+def foreground_mask(coverage: np.ndarray) -> np.ndarray:
+    """The 8-bit foreground mask of a view: 255 where at least half of the pixel's sub-pixel
+    rays hit something (`render_view`'s coverage), else 0."""
+    return np.where(coverage >= 0.5, 255, 0).astype(np.uint8)[..., None]
+
+
 def cameras_document(sensor: Sensor, cfg: Preset, records: list, ground_truth: str, **source) -> dict:
     """gt/cameras.json: the sensor, what the ground truth is, the views (`source`: the keys
     that say where the views come from and whether their true cameras are known)."""
@@ -371,22 +380,25 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
     sensor = make_sensor(cfg)
     rng = np.random.default_rng(cfg.seed)
     world = make_world(cfg.layout, seed=cfg.seed, n_emitters=cfg.emitters)
-    make_cameras = forward_facing_cameras if cfg.layout == "forward" else orbit_cameras
-    cameras = make_cameras(cfg.views, cfg.width, cfg.height, seed=cfg.seed)
+    cameras = CAMERAS[cfg.layout](cfg.views, cfg.width, cfg.height, seed=cfg.seed)
+    masks = cfg.layout == "object"
 
     config = {**opts.config(), "resolved": json.loads(json.dumps(asdict(cfg)))}
     with StageWriter(scene, "synth", config, targets=("raw", "images")) as w:
         views, depths = [], []
         for i, cam in enumerate(progress_bar(cameras, "synth", "view", progress)):
             name = view_name(i)
-            rgb, depth = render_view(world, cam)
+            rgb, depth, coverage = render_view(world, cam, coverage=True)
             view = write_raw_view(w, name, rgb, sensor, cfg, i, rng)
+            if masks:
+                write_png(w.path("mask", view=name), foreground_mask(coverage))
             jpeg_rgb = linear_rgb(view.dn, sensor.pattern, sensor.raw_to_rgb, (sensor.black, cfg.white_level)).numpy()
             display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur), bits=8)
             write_jpeg(w.dir("images") / f"{name}.jpg", display)
             write_exr(w.path("depth", view=name), depth)
-            view.record.update(camera=cam.to_json(), depth_range=[float(depth.min()), float(depth.max())])
-            depths.append(depth)
+            seen = depth[np.isfinite(depth)]
+            view.record.update(camera=cam.to_json(), depth_range=[float(seen.min()), float(seen.max())])
+            depths.append(seen)
             views.append(view)
         records = [v.record for v in views]
         all_depth = np.concatenate([d.ravel() for d in depths])
@@ -400,6 +412,14 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
         )
         write_json_atomic(w.path("cameras"), {**doc, "layout": cfg.layout})
         decide_sensor(w, cfg, sensor)
+        w.decide(
+            "masks",
+            masks,
+            "gt/mask/*.png: foreground (255) where at least half of a pixel's sub-pixel rays hit an object, "
+            "background (0) where it sees the black beyond (masked metrics, Table 2)"
+            if masks
+            else "none: every ray hits a surface of the room",
+        )
         w.decide(
             "true_poses",
             opts.true_poses,

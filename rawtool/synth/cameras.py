@@ -11,7 +11,9 @@ are square (fx = fy).
 
 Layouts: forward-facing cameras sit around `FORWARD_EYE`, 4 m in front of the look-at centre
 (on the -y side) and 0.6 m above it, looking along +y; orbit cameras sit on a ring of radius
-`ORBIT_RADIUS` at height `ORBIT_HEIGHT` around the z axis.
+`ORBIT_RADIUS` at height `ORBIT_HEIGHT` around the z axis; hemisphere cameras (the "object"
+layout, NeRF's Blender scenes) lie on the upper hemisphere of radius `HEMISPHERE_RADIUS`
+around `OBJECT_CENTRE`, looking at it.
 """
 
 from dataclasses import dataclass
@@ -25,6 +27,9 @@ FORWARD_SPREAD = (0.6, 0.45)  # width, height of the region of camera centres, m
 ORBIT_RADIUS = 4.0
 ORBIT_HEIGHT = 1.2
 DEFAULT_FOV_DEG = 50.0
+OBJECT_CENTRE = np.array([0.0, 0.0, -0.2])
+HEMISPHERE_RADIUS = 3.5
+HEMISPHERE_ELEVATION_DEG = (15.0, 70.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,5 +167,25 @@ def orbit_cameras(n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_
         eye = np.array([radius * np.cos(angle), radius * np.sin(angle), z])
         target = LOOK_AT + rng.normal(scale=0.04, size=3)
         c2w = look_at(eye, target, roll_deg=rng.uniform(-1.0, 1.0))
+        cameras.append(camera_from_fov(c2w, width, height, fov_deg))
+    return cameras
+
+
+def hemisphere_cameras(
+    n: int, width: int, height: int, fov_deg: float = DEFAULT_FOV_DEG, seed: int = 0
+) -> list[Camera]:
+    """`n` cameras on the upper hemisphere of radius `HEMISPHERE_RADIUS` around
+    `OBJECT_CENTRE`: a Fibonacci spiral in the band of elevations `HEMISPHERE_ELEVATION_DEG`
+    (even in area), azimuths jittered by ±0.15 of their spacing, each aimed at the centre
+    and rolled by up to ±1°."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.sin(np.deg2rad(HEMISPHERE_ELEVATION_DEG))
+    k = np.arange(n) + 0.5
+    elevation = np.arcsin(lo + (hi - lo) * k / n)
+    azimuth = k * np.pi * (3 - np.sqrt(5)) + rng.uniform(-0.15, 0.15, size=n) * 2 * np.pi / n
+    cameras = []
+    for a, e in zip(azimuth, elevation):
+        eye = OBJECT_CENTRE + HEMISPHERE_RADIUS * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+        c2w = look_at(eye, OBJECT_CENTRE, roll_deg=rng.uniform(-1.0, 1.0))
         cameras.append(camera_from_fov(c2w, width, height, fov_deg))
     return cameras

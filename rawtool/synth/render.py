@@ -81,10 +81,12 @@ def shade(world, origin, dirs, t, index) -> np.ndarray:
     return rgb
 
 
-def render_view(world, camera, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def render_view(world, camera, supersample: int = 2, coverage: bool = False) -> tuple:
     """The clean view of `world` from `camera`: (rgb H×W×3, the mean radiance of
     supersample² stratified sub-pixel rays per pixel; depth H×W, the z-depth of the first
-    hit of each pixel-centre ray), both float32."""
+    hit of each pixel-centre ray, inf where it hits nothing), both float32; with `coverage`
+    also the fraction (H×W float32) of each pixel's sub-pixel rays that hit a surface or an
+    emitter (the foreground of a scene with nothing behind its objects)."""
     primitives = world.surfaces + world.emitters
     origin, dirs = camera_rays(camera, subpixel_offsets(supersample))
     dirs = dirs.reshape(-1, 3)
@@ -92,4 +94,8 @@ def render_view(world, camera, supersample: int = 2) -> tuple[np.ndarray, np.nda
     rgb = shade(world, origin, dirs, t, index).reshape(camera.height, camera.width, -1, 3)
     _, centre_dirs = camera_rays(camera, np.zeros((1, 2)))
     depth, _ = first_hit(primitives, origin, centre_dirs.reshape(-1, 3))
-    return rgb.mean(axis=2), depth.reshape(camera.height, camera.width).astype(np.float32)
+    out = (rgb.mean(axis=2), depth.reshape(camera.height, camera.width).astype(np.float32))
+    if coverage:
+        hit = (index >= 0).reshape(camera.height, camera.width, -1)
+        out = (*out, hit.mean(axis=2).astype(np.float32))
+    return out

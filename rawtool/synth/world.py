@@ -12,8 +12,10 @@ albedo × texture × (ambient + directional × max(0, n·l)); emitters have cons
 Layouts (see `make_world`): "forward" is a textured floor (z = -1) and back wall (y = 3)
 with 4-6 objects between y = -1.4 and y = 2, in front of `cameras.forward_facing_cameras`;
 "360" is a closed textured room x, y ∈ [-6, 6], z ∈ [-1, 4] with 4-6 objects standing over
-floor points within 1.6 m of the z axis, around which `cameras.orbit_cameras` circle. Object
-centres lie between the floor and z = 0.5; emitters float in free space near the objects.
+floor points within 1.6 m of the z axis, around which `cameras.orbit_cameras` circle; "object"
+(the supplement's Lego scene, §5.3) is 3-5 objects within 0.8 m of the z axis and nothing
+else (rays that miss them see black), seen by `cameras.hemisphere_cameras`. Object centres lie
+between the floor and z = 0.5; emitters float in free space near the objects.
 """
 
 from dataclasses import dataclass, field
@@ -55,6 +57,7 @@ LAYOUTS = {
         (-2.0, -2.0, -0.8),
         (2.0, 2.0, 1.2),
     ),
+    "object": Layout((-1.0, -1.0, FLOOR_Z), (1.0, 1.0, 0.5), (), 0.02, (-1.2, -1.2, -0.8), (1.2, 1.2, 0.8)),
 }
 
 
@@ -327,11 +330,28 @@ def orbit_objects(rng) -> list:
     return place_objects(rng, int(rng.integers(4, 7)), propose_xy)
 
 
+def object_objects(rng) -> list:
+    """3-5 objects over floor points within 0.8 m of the z axis (a compact cluster)."""
+
+    def propose_xy(rng, index):
+        angle, distance = rng.uniform(0, 2 * np.pi), 0.8 * np.sqrt(rng.uniform())
+        return distance * np.cos(angle), distance * np.sin(angle)
+
+    return place_objects(rng, int(rng.integers(3, 6)), propose_xy)
+
+
+CAMERAS = {
+    "forward": cameras.forward_facing_cameras,
+    "360": cameras.orbit_cameras,
+    "object": cameras.hemisphere_cameras,
+}
+OBJECTS = {"forward": forward_objects, "360": orbit_objects, "object": object_objects}
+
+
 def reference_cameras(layout: str) -> list:
     """Four small views of the layout: they measure its typical diffuse radiance and must
     see every emitter."""
-    make = cameras.forward_facing_cameras if layout == "forward" else cameras.orbit_cameras
-    return make(4, 64, 48)
+    return CAMERAS[layout](4, 64, 48)
 
 
 def is_visible(world: World, eye, centre, radius: float) -> bool:
@@ -375,7 +395,7 @@ def random_emitters(rng, world: World, objects, n: int, gain_range, views) -> li
 
 
 def make_world(layout: str = "forward", seed: int = 0, n_emitters: int = 0, emitter_gain=(100.0, 1000.0)) -> World:
-    """A random scene of `layout` ("forward" or "360", see the module docstring), with
+    """A random scene of `layout` ("forward", "360" or "object", see the module docstring), with
     `n_emitters` emissive spheres whose luminance is 100-1000× (log-uniform in
     `emitter_gain`) its typical diffuse radiance `reference_radiance`."""
     if layout not in LAYOUTS:
@@ -383,10 +403,11 @@ def make_world(layout: str = "forward", seed: int = 0, n_emitters: int = 0, emit
     rng = np.random.default_rng(seed)
     spec = LAYOUTS[layout]
     room = [room_face(rng, spec.room_low, spec.room_high, axis, side, spec.room_texel) for axis, side in spec.faces]
-    objects = forward_objects(rng) if layout == "forward" else orbit_objects(rng)
+    objects = OBJECTS[layout](rng)
     world = World(surfaces=room + objects, layout=layout)
     views = reference_cameras(layout)
     diffuse = np.stack([render.render_view(world, view, supersample=1)[0] for view in views])
-    world.reference_radiance = float(np.median(render.luminance(diffuse)))
+    lit = render.luminance(diffuse)
+    world.reference_radiance = float(np.median(lit[lit > 0]))  # of the surfaces seen (not the black beyond)
     world.emitters = random_emitters(rng, world, objects, n_emitters, emitter_gain, views)
     return world
