@@ -18,7 +18,8 @@ TRAIN_BUDGET ?= 170
 
 BATCH_ARGS ?=
 
-.PHONY: setup demo dark batch test bench clean-demo scene-index losses table2
+.PHONY: setup demo dark batch test bench clean-demo scene-index losses table2 miscalibration fig5 fig6 \
+	defocus-figure paper
 
 # The paper's results (README "Reproducing the paper"): each target writes results/NAME/
 # (CSV, Markdown, PNG) and prints its table beside the paper's. They run at a reduced size on a
@@ -86,6 +87,26 @@ losses: setup
 ## NeRF vs RawNeRF, masked and unmasked PSNR and SSIM (∞, 1/30, 1/240 here; FULL=1: all seven).
 table2: setup
 	$(PAPER)/table2.py $(FULL_FLAG)
+
+## §4.4 / Fig. 3: eq. 28 per Bayer channel on a DNG shutter sweep with a planted miscalibration,
+## and RawNeRF's learned per-shutter gains against the planted ones at ε = 1e-3 and 1e-2.
+miscalibration: setup
+	$(PAPER)/miscalibration.py $(FULL_FLAG)
+
+## §6.2 / Fig. 6: Bayer-masked against demosaicked supervision with hot pixels (colour noise).
+fig6: setup
+	$(PAPER)/fig6.py $(FULL_FLAG)
+
+## §6.1 / Fig. 5: LDR NeRF on camera JPEGs vs LDR NeRF on our sRGB vs RawNeRF.
+fig5: setup
+	$(PAPER)/fig5.py $(FULL_FLAG)
+
+## §7: focus pull and aperture sweep from the cached MPI (reuses fig6's trained scene when present).
+defocus-figure: setup
+	$(PAPER)/defocus_figure.py $(FULL_FLAG)
+
+## Every paper target above, one after another (about 2 hours on 2 CPU cores).
+paper: scene-index losses table2 miscalibration fig6 fig5 defocus-figure
 
 ## The test suite (CI runs exactly this).
 test: setup

@@ -99,3 +99,50 @@ def plot_curves(path: Path, curves: dict, title: str, ylabel: str = "held-out PS
     with atomic_path(Path(path)) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
+
+
+def render_heldout(scene, stage: str = "train") -> dict:
+    """Held-out views of the run in SCENE/STAGE rendered and affine-aligned as `rawtool eval`
+    does (per RGGB plane in raw, then §4.3 at the truth's exposure; the LDR baseline per sRGB
+    plane): name → {"render", "truth", "noisy"} display sRGB H×W×3 float."""
+    import numpy as np
+
+    from nerf.views import render_image
+    from rawtool.raw.align import align_raw, align_srgb, in_display_range, raw_to_display, truth_white
+    from rawtool.scene import Scene
+    from rawtool.stages.views import ground_truth, load_views, trained_run
+
+    scene = Scene(scene)
+    views = load_views(scene)
+    run = trained_run(scene, views, stage)
+    model = run.load_model().eval()
+    out = {}
+    for i in run.test:
+        name = views.names[i]
+        truth = ground_truth(scene, name)[..., :3]
+        pattern = views.pattern
+        raw_to_rgb = np.asarray(views.frames[i]["raw_to_rgb"], np.float32)
+        white = truth_white(truth, raw_to_rgb, None)
+        truth_srgb = raw_to_display(truth, raw_to_rgb, white, None)
+        fit = in_display_range(truth, raw_to_rgb, white, None)
+        ratio, shutter = views.exposure(i)
+        raw = run.mode == "raw"
+        pred = render_image(model, views.cameras, i, *((ratio, shutter) if raw else (None, None)))["rgb"]
+        render = (
+            raw_to_display(align_raw(pred, truth, None, fit), raw_to_rgb, white, None)
+            if raw
+            else align_srgb(pred, truth_srgb)
+        )
+        noisy = raw_to_display(align_raw(views.noisy(i), truth, pattern, fit), raw_to_rgb, white, pattern)
+        out[name] = {"render": np.asarray(render), "truth": np.asarray(truth_srgb), "noisy": np.asarray(noisy)}
+    return out
+
+
+def panel_png(path, tiles: list) -> None:
+    """Display images side by side (clipped to [0, 1]) as one 8-bit PNG."""
+    import numpy as np
+
+    from rawtool.io.images import write_png
+
+    row = np.concatenate([np.clip(np.asarray(t, np.float32), 0, 1) for t in tiles], axis=1)
+    write_png(path, (row * 255 + 0.5).astype(np.uint8))

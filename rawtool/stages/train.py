@@ -114,6 +114,17 @@ class TrainOptions(Options):
         min_open=True,
     )
     power: float = option(POWER, "p of that weight (eq. 18).", min=0)
+    demosaic: bool = option(
+        False,
+        "Raw mode on CFA data: supervise all three channels of the bilinearly demosaicked frames instead of "
+        "the measured channel only (the Bayer mask of §6.2; supplement Fig. 6's comparison).",
+    )
+    ldr_source: str = option(
+        "pipeline",
+        "--mode ldr targets: pipeline (the raw frames postprocessed by §4.3, one exposure) or jpeg (the "
+        "scene's camera JPEGs in images/, as a standard NeRF would use; supplement Fig. 5).",
+        choices=("pipeline", "jpeg"),
+    )
     batch_rays: int = option(TrainConfig.batch_rays, "Rays per training step.", min=1)
     eval_every_s: float = interval(TrainConfig.eval_every_s, "held-out evaluations", "--eval-every")
     checkpoint_every_s: float = interval(
@@ -187,6 +198,23 @@ def stage_name(mode: str) -> str:
     return "train" if mode == "raw" else "train_ldr"
 
 
+def camera_jpeg(scene: Scene, name: str, width: int, height: int) -> np.ndarray:
+    """The camera JPEG images/NAME.jpg as sRGB float32 H×W×3 for `--ldr-source jpeg`; one line
+    naming the file when it is missing or of another size than the raw frames."""
+    from rawtool.io.images import read_image
+
+    path = next((p for p in scene.image_files() if p.stem == name), None)
+    if path is None:
+        raise RawtoolError(f"{scene.images_dir / name}.jpg: no camera JPEG for this view; use --ldr-source pipeline")
+    rgb = read_image(path)[..., :3]
+    if rgb.shape[:2] != (height, width):
+        raise RawtoolError(
+            f"{path}: {rgb.shape[1]}×{rgb.shape[0]}, the raw frames are {width}×{height}; "
+            "resize the JPEGs or use --ldr-source pipeline"
+        )
+    return rgb.astype(np.float32)
+
+
 def signal_to_noise(frames, noise_profile) -> float | None:
     """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the scene's (shot, read)
     (`IngestOutput.noise_profile`: the DNG NoiseProfile, or the estimate from the data); None
@@ -209,9 +237,11 @@ def exposure_reason(mode: str, multi_exposure: bool) -> str:
     )
 
 
-def bayer_mask_reason(mode: str, linear: bool) -> str:
+def bayer_mask_reason(mode: str, linear: bool, demosaic: bool = False) -> str:
     if mode == "ldr":
         return "LDR baseline on sRGB images"
+    if demosaic and not linear:
+        return "--demosaic: all three channels of the bilinearly demosaicked frames supervised (Fig. 6), no mask"
     return "linear DNG: all three channels measured" if linear else "loss on the measured CFA channel only (§6.2)"
 
 
@@ -325,8 +355,12 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     ratio, shutter, raw_to_rgb = views.ratio, views.shutter, views.raw_to_rgb
     raw_mode, multi = opts.mode == "raw", views.multi_exposure
 
-    if raw_mode:
+    if raw_mode and opts.demosaic and not linear:
+        targets = torch.stack([demosaic_bilinear(f, pattern) for f in stack])
+    elif raw_mode:
         targets = stack
+    elif opts.ldr_source == "jpeg":
+        targets = torch.from_numpy(np.stack([camera_jpeg(scene, names[i], w, h) for i in range(len(names))]))
     else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
         white, srgb = None, []
         for f, img in zip(frame, stack):
@@ -345,7 +379,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         cameras=type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], w, h),
         targets=targets[sel],
         mask=mask[sel] if mask.dim() == 3 else mask,
-        pattern=pattern if (raw_mode and not linear) else None,
+        pattern=pattern if (raw_mode and not linear and not opts.demosaic) else None,
         ratio=ratio[sel] if multi and raw_mode else None,
         shutter=shutter[sel] if multi and raw_mode else None,
     )
@@ -458,7 +492,15 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         if p.left_out:
             wr.warn(p.left_out)
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
-        wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
+        wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear, opts.demosaic))
+        if opts.mode == "ldr":
+            wr.decide(
+                "ldr_targets",
+                opts.ldr_source,
+                "the camera JPEGs of images/ (Fig. 5)"
+                if opts.ldr_source == "jpeg"
+                else "the raw frames postprocessed by §4.3 at the first frame's exposure",
+            )
         wr.decide("saturation_mask", p.saturated > 0, saturation_reason(p.saturated))
         wr.decide(
             "space",
