@@ -105,8 +105,10 @@ fig5: setup
 defocus-figure: setup
 	$(PAPER)/defocus_figure.py $(FULL_FLAG)
 
-## Every paper target above, one after another (about 2 hours on 2 CPU cores).
-paper: scene-index losses table2 miscalibration fig6 fig5 defocus-figure
+## Every paper target above, one after another (about 2 hours on 2 CPU cores), then the scene
+## index of the scenes they made.
+paper: losses table2 miscalibration fig6 fig5 defocus-figure
+	$(PAPER)/scene_index.py $(ROOT)/results/*
 
 ## The test suite (CI runs exactly this).
 test: setup
