@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import make_scene
 
@@ -60,3 +61,42 @@ def test_capture_times_parse_exif_and_span():
     t = scene_index.parse_time("2022:03:04 20:21:05\x00")
     assert t.hour == 20 and t.second == 5 and scene_index.parse_time("garbage") is None
     assert scene_index.span_text(213.4) == "3:33"
+
+
+def test_table2_light_level_meets_its_target_and_the_noise_follows_the_model():
+    from pipelines.paper import table2
+    from rawtool.raw.align import psnr
+
+    g = np.random.default_rng(0)
+    clean = g.uniform(0.0, 0.3, (2, 32, 32, 3)).astype(np.float32)
+    raw_to_rgb, white, shot, read = np.eye(3), 0.25, 2e-3, 4e-5
+    level = table2.light_level(clean, raw_to_rgb, white, shot, read, target_db=18.0)
+    gain = level / 7
+    got = np.mean(
+        [
+            psnr(
+                table2.srgb(table2.noisy_view(c, gain, shot, read, k) / gain, raw_to_rgb, white),
+                table2.srgb(c, raw_to_rgb, white),
+            )
+            for k, c in enumerate(clean)
+        ]
+    )
+    assert got == pytest.approx(18.0, abs=0.05)
+    flat = np.full((256, 256, 3), 0.1, np.float32)
+    y = table2.noisy_view(flat, 2.0, shot, read, 1)
+    assert y.mean() == pytest.approx(0.2, abs=1e-3)  # unbiased: no clip, no quantisation
+    assert y.var() == pytest.approx(shot * 0.2 + read, rel=0.03)
+
+
+def test_fig6_chroma_error_ignores_grey_errors():
+    from pipelines.paper import fig6
+
+    g = np.random.default_rng(1)
+    truth = np.full((40, 40, 3), 0.05)
+    truth[:, 20:] = 0.8  # a bright half: not dark
+    region = fig6.flat_dark(truth, q=60)
+    assert region[:, :19].any() and not region[:, 21:].any()
+    grey = truth + g.normal(0, 0.05, (40, 40, 1))  # the same error in R, G and B: no colour noise
+    colour = truth + g.normal(0, 0.05, (40, 40, 3))
+    assert fig6.chroma_error_variance(grey, truth, region) < 1e-12
+    assert fig6.chroma_error_variance(colour, truth, region) == pytest.approx(2 * 0.05**2, rel=0.2)
