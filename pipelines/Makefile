@@ -86,7 +86,7 @@ losses: setup
 ## Table 2 (§5.3): the shutter sweep ∞ … 1/240 on the Lego-like object scene, noisy input vs LDR
 ## NeRF vs RawNeRF, masked and unmasked PSNR and SSIM (∞, 1/30, 1/240 here; FULL=1: all seven).
 table2: setup
-	$(PAPER)/table2.py $(FULL_FLAG)
+	$(PAPER)/table2.py $(FULL_FLAG) $(TABLE2_ARGS)
 
 ## §4.4 / Fig. 3: eq. 28 per Bayer channel on a DNG shutter sweep with a planted miscalibration,
 ## and RawNeRF's learned per-shutter gains against the planted ones at ε = 1e-3 and 1e-2.

@@ -1,20 +1,23 @@
 """Supplement Table 2 (§5.3): the simulated shutter-speed sweep on a Lego-like synthetic
 object, noisy input vs LDR NeRF vs RawNeRF: results/table2/.
 
-    python pipelines/paper/table2.py [--full] [--shutters inf 1/30 1/240] [--steps N]
+    python pipelines/paper/table2.py [--full] [--rig forward|hemisphere] [--shutters inf 1/30 1/240] [--steps N]
 
-The scene is `rawtool synth --preset object` (a cluster of objects on black, views on the
-upper hemisphere) with --no-noise: its clean linear EXRs (gt/linear, camera RGB) and
-foreground masks (gt/mask) are the data. As §5.3, there is no mosaic, demosaic or
-quantisation: at shutter t each view is x·L·t plus Gaussian shot + read noise of a real
-sensor model at ISO 3200 (`rawtool.raw.noise`: variance shot·s + read at signal s), in float,
-unclipped. The light level L is set once so that the noisy input at 1/7 s scores the paper's
-20.16 dB; the other shutters follow from the noise model alone. "∞" is the clean data.
-Per shutter two models are trained alike from the same views and steps (nerf.trainer, true
-cameras, the contracted 360° space): RawNeRF on the linear data (reweighted L2, ε = 1e-3) and
-LDR NeRF on it postprocessed to clipped sRGB (plain L2). Scores on held-out views, in sRGB at
-the truth's exposure (97th percentile of a training view's truth), not affine-aligned:
-PSNR unmasked (the supplement's Table 2) and over the foreground mask (the main text's), SSIM.
+The scene is the world of `rawtool synth --preset object` (a cluster of objects on black).
+With `--rig hemisphere` it is that command's scene itself (views on the upper hemisphere,
+--no-noise; its clean linear EXRs in camera RGB and its foreground masks are the data); with
+`--rig forward` (the default: the 360° contracted space does not yet train on this CPU) the
+same world is rendered here by synth's functions from forward-facing cameras (NDC space).
+As §5.3, there is no mosaic, demosaic or quantisation: at shutter t each view is x·L·t plus
+Gaussian shot + read noise of a real sensor model at ISO 3200 (`rawtool.raw.noise`:
+variance shot·s + read at signal s), in float, unclipped. The light level L is set once so
+that the noisy input at 1/7 s scores the paper's 20.16 dB; the other shutters follow from
+the noise model alone. "∞" is the clean data. Per shutter two models are trained alike from
+the same views and steps (nerf.trainer, true cameras): RawNeRF on the linear data
+(reweighted L2, ε = 1e-3) and LDR NeRF on it postprocessed to clipped sRGB (plain L2).
+Scores on held-out views, in sRGB at the truth's exposure (97th percentile of a training
+view's truth), not affine-aligned: PSNR unmasked (the supplement's Table 2) and over the
+foreground mask (the main text's), SSIM.
 """
 
 import argparse
@@ -91,6 +94,34 @@ def make_scene(scene: Path, full: bool) -> None:
     rawtool("synth", str(scene), "--preset", "object", "--no-noise", "--optics-blur", "0", "--force", *size)
 
 
+def forward_views(n: int, size: int):
+    """The object scene's world seen by forward-facing cameras instead of the hemisphere (the
+    NDC space, which trains well on a CPU): rendered here with synth's functions, as `load`
+    returns a synth scene (clean camera RGB at the preset's brightness, coverage masks)."""
+    from rawtool.cameras import Cameras
+    from rawtool.stages.synth import PRESETS, foreground_mask, make_sensor
+    from rawtool.synth.cameras import forward_facing_cameras
+    from rawtool.synth.render import render_view
+    from rawtool.synth.unprocess import linear_to_camera
+    from rawtool.synth.world import make_world
+
+    cfg = PRESETS["object"]
+    sensor = make_sensor(cfg)
+    world = make_world("object")
+    clean, masks, depths, records = [], [], [], []
+    for i, cam in enumerate(forward_facing_cameras(n, size, size)):
+        rgb, depth, coverage = render_view(world, cam, coverage=True)
+        clean.append(linear_to_camera(rgb, sensor, cfg.brightness))
+        masks.append(foreground_mask(coverage)[..., 0] > 0)
+        depths.append(depth[np.isfinite(depth)])
+        records.append({"name": f"view_{i:03d}", "camera": cam.to_json()})
+    seen = np.concatenate(depths)
+    bounds = (0.9 * float(seen.min()), 1.1 * float(seen.max()))
+    cams = Cameras.from_synth_views(records).to_nerf()
+    names = [r["name"] for r in records]
+    return names, cams, np.stack(clean), np.stack(masks), np.asarray(sensor.raw_to_rgb, np.float64), bounds
+
+
 def load(scene: Path):
     """Cameras (nerf), clean views (N, H, W, 3 camera RGB), masks (N, H, W bool), raw→sRGB."""
     from rawtool.cameras import Cameras
@@ -117,19 +148,21 @@ def scores(pred_srgb, truth_srgb, masks) -> dict:
     return {k: float(np.mean(v)) for k, v in out.items()}
 
 
-def train_one(method, targets, cams, train_idx, test_idx, truth_srgb, masks, raw_to_rgb, white, gain, steps, out_dir):
+def train_one(
+    method, targets, cams, train_idx, test_idx, truth_srgb, masks, raw_to_rgb, white, gain, steps, out_dir, bounds
+):
     """Train one model; returns (held-out sRGB renders, its metrics rows)."""
     import torch
 
     from nerf import trainer
     from nerf.config import TrainConfig
-    from nerf.rays import Cameras, contracted_space_for
+    from nerf.rays import Cameras, contracted_space_for, ndc_space_for
     from nerf.views import render_view
     from rawtool.raw.align import psnr
 
     sel = torch.tensor(train_idx)
     train_cams = Cameras(cams.c2w[sel], cams.intrinsics[sel], cams.distortion[sel], cams.width, cams.height)
-    space = contracted_space_for(train_cams)
+    space = contracted_space_for(train_cams) if bounds is None else ndc_space_for(train_cams, *bounds)
     raw = method == "RawNeRF"
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)
@@ -166,6 +199,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--shutters", nargs="*", default=None, help="shutter labels [inf 1/30 1/240; --full: all seven]")
     ap.add_argument("--steps", type=int, default=None, help="training steps per model [600; --full 20000]")
     ap.add_argument("--scene", type=Path, default=None, help="scene folder [results/table2/scene]")
+    ap.add_argument(
+        "--rig",
+        choices=("hemisphere", "forward"),
+        default="forward",
+        help="cameras: forward-facing (NDC; default) or the hemisphere of `synth --preset object` (360°, the "
+        "contracted space, which does not yet train on a CPU: 9.8 dB at ∞ after 300 steps)",
+    )
     args = ap.parse_args(argv)
     shutters = args.shutters or (list(SHUTTERS) if args.full else ["inf", "1/30", "1/240"])
     unknown = [s for s in shutters if s not in SHUTTERS]
@@ -175,9 +215,12 @@ def main(argv: list[str]) -> int:
     steps = args.steps or (20000 if args.full else 600)
     out = results_dir("table2")
     scene = args.scene or out / "scene"
-    if not (scene / "synth" / "manifest.json").is_file():
-        make_scene(scene, args.full)
-    names, cams, clean, masks, raw_to_rgb = load(scene)
+    if args.rig == "forward":
+        names, cams, clean, masks, raw_to_rgb, bounds = forward_views(*((160, 400) if args.full else (28, 64)))
+    else:
+        if not (scene / "synth" / "manifest.json").is_file():
+            make_scene(scene, args.full)
+        (names, cams, clean, masks, raw_to_rgb), bounds = load(scene), None
     test_idx = [i for i in range(len(names)) if i % HOLDOUT_EVERY == 0]
     train_idx = [i for i in range(len(names)) if i % HOLDOUT_EVERY]
     _, white = (None, float(np.percentile(clean[train_idx[0]] @ raw_to_rgb.T, 97)))
@@ -212,6 +255,7 @@ def main(argv: list[str]) -> int:
                 gain,
                 steps,
                 out / "runs" / f"{method.replace(' ', '_')}_{label.replace('/', '-')}",
+                bounds,
             )
             s = scores(renders, truth, test_masks)
             s.update(seconds=result.wall_s, stage_s=time.perf_counter() - t0, skipped=result.skipped_steps)
@@ -259,7 +303,7 @@ def main(argv: list[str]) -> int:
         if (m, first) in results
     }
     paper_drop = {m: PAPER[m][SHUTTERS.index(first)] - PAPER[m][SHUTTERS.index(last)] for m in drops}
-    size = f"{len(train_idx)} training / {len(test_idx)} held-out views of {cams.width}×{cams.height}"
+    size = f"{len(train_idx)} training / {len(test_idx)} held-out {args.rig} views of {cams.width}×{cams.height}"
     note = (
         f"Ours (paper's in brackets). {size}, {steps} steps per model, ISO {ISO}, light level L = {level:.4g} "
         f"(noisy input at 1/7 s set to {CALIBRATION_PSNR} dB). Drop {('∞' if first == 'inf' else first)} → {last}: "
