@@ -88,8 +88,8 @@ def plot_curves(path: Path, curves: dict, title: str, ylabel: str = "held-out PS
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
-    for name, (xs, ys) in curves.items():
-        ax.plot(xs, ys, marker=".", label=name)
+    for k, (name, (xs, ys)) in enumerate(curves.items()):
+        ax.plot(xs, ys, marker=".", label=name, color=plt.cm.tab20(k % 20), ls="-" if k < 10 else "--")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
