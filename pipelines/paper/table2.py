@@ -197,7 +197,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="paper scale: 160 views of 400×400, every shutter, 20000 steps")
     ap.add_argument("--shutters", nargs="*", default=None, help="shutter labels [inf 1/30 1/240; --full: all seven]")
-    ap.add_argument("--steps", type=int, default=None, help="training steps per model [600; --full 20000]")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per model [1000; --full 20000]")
+    ap.add_argument("--views", type=int, default=56, help="forward rig: views (every 7th held out) [56; --full 160]")
     ap.add_argument("--scene", type=Path, default=None, help="scene folder [results/table2/scene]")
     ap.add_argument(
         "--rig",
@@ -212,11 +213,11 @@ def main(argv: list[str]) -> int:
     if unknown:
         print(f"table2: --shutters {unknown[0]}: not one of {' '.join(SHUTTERS)}")
         return 2
-    steps = args.steps or (20000 if args.full else 600)
+    steps = args.steps or (20000 if args.full else 1000)
     out = results_dir("table2")
     scene = args.scene or out / "scene"
     if args.rig == "forward":
-        names, cams, clean, masks, raw_to_rgb, bounds = forward_views(*((160, 400) if args.full else (28, 64)))
+        names, cams, clean, masks, raw_to_rgb, bounds = forward_views(*((160, 400) if args.full else (args.views, 64)))
     else:
         if not (scene / "synth" / "manifest.json").is_file():
             make_scene(scene, args.full)
