@@ -17,6 +17,7 @@ import argparse
 import json
 import sys
 import time
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -165,7 +166,7 @@ def main(argv: list[str]) -> int:
     scene = out / "scene"
     if not (scene / "bounds" / "manifest.json").is_file():
         size = [] if args.full else ["--views", "24", "--width", "120", "--height", "90"]
-        shutters = [x for s in TRAIN_SHUTTERS for x in ("--shutter", s)]
+        shutters = [x for s in TRAIN_SHUTTERS for x in ("--shutter", repr(float(Fraction(s))))]
         rawtool("synth", str(scene), "--preset", "dark", "--true-poses", "--force", *shutters, *size)
         for stage in ("ingest", "poses", "bounds"):
             rawtool(stage, str(scene))
