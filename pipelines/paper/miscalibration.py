@@ -148,7 +148,7 @@ def main(argv: list[str]) -> int:
         rows.append(
             [f"1/{round(1 / t)}"]
             + [f"{e:.4f} ({p:.4f})" for e, p in zip(est, want)]
-            + [float(np.abs(est - want).max())]
+            + [f"{np.abs(est - want).max():.4f}"]
         )
     part1 = write_table(
         out,
