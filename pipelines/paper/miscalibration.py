@@ -132,6 +132,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="paper scale: 12 MP sweep, the dark preset's full size")
     ap.add_argument("--steps", type=int, default=None, help="training steps per ε [800; --full 20000]")
+    ap.add_argument("--sweep-only", action="store_true", help="part 1 only (the eq. 28 sweep, seconds; no training)")
     args = ap.parse_args(argv)
     out = results_dir("miscalibration")
     t0 = time.perf_counter()
@@ -161,6 +162,8 @@ def main(argv: list[str]) -> int:
     )
     print(part1)
     sweep_s = time.perf_counter() - t0
+    if args.sweep_only:
+        return 0
 
     steps = args.steps or (20000 if args.full else 800)
     scene = out / "scene"
