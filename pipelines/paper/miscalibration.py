@@ -154,7 +154,7 @@ def main(argv: list[str]) -> int:
     part1 = write_table(
         out,
         "eq28",
-        ["shutter"] + [f"{n}: eq. 28 (planted)" for n in names] + ["max |error|"],
+        ["shutter"] + [f"{n}: eq. 28 (planted)" for n in names] + ["max abs error"],
         rows,
         f"Eq. 28 from the DNGs at the true black level 528, {FRAMES} frames per shutter averaged, "
         f"{w}×{h}, ISO 400. The paper's Fig. 3 (iPhone X) shows the same shape: 1 at the longest shutter, "
