@@ -100,3 +100,18 @@ def test_fig6_chroma_error_ignores_grey_errors():
     colour = truth + g.normal(0, 0.05, (40, 40, 3))
     assert fig6.chroma_error_variance(grey, truth, region) < 1e-12
     assert fig6.chroma_error_variance(colour, truth, region) == pytest.approx(2 * 0.05**2, rel=0.2)
+
+
+def test_miscalibration_sweep_recovers_the_planted_decay(tmp_path, monkeypatch):
+    """`make miscalibration`'s part 1 end to end (real DNGs written and read back, seconds)."""
+    from pipelines.paper import miscalibration
+
+    monkeypatch.setattr(miscalibration, "results_dir", lambda name: tmp_path)
+    assert miscalibration.main(["--sweep-only"]) == 0
+    with open(tmp_path / "eq28.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["shutter"] for r in rows] == ["1/30", "1/60", "1/125", "1/250", "1/500", "1/1000", "1/2000"]
+    assert all(float(r["max abs error"]) < 0.01 for r in rows)
+    blue = float(rows[-1]["B: eq. 28 (planted)"].split()[0])
+    assert blue == pytest.approx(0.75, abs=0.01)  # the planted fastest gain, measured from the pixels
+    assert (tmp_path / "eq28.png").stat().st_size > 10000 and len(list((tmp_path / "sweep").glob("*.dng"))) == 21
