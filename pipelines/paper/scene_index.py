@@ -157,6 +157,10 @@ def main(argv: list[str]) -> int:
         print(f"scene_index: {', '.join(map(str, paths))}: no scene folders (raw/ or images/) found")
         return 2
     rows = [scene_row(s) for s in scenes]
+    names = [r[0] for r in rows]
+    for r, s in zip(rows, scenes):  # scenes of the same name are told apart by their parent folder
+        if names.count(r[0]) > 1:
+            r[0] = f"{s.parent.name}/{s.name}"
     out = results_dir("scene_index")
     paper = write_table(
         out,
