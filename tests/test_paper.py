@@ -115,3 +115,27 @@ def test_miscalibration_sweep_recovers_the_planted_decay(tmp_path, monkeypatch):
     blue = float(rows[-1]["B: eq. 28 (planted)"].split()[0])
     assert blue == pytest.approx(0.75, abs=0.01)  # the planted fastest gain, measured from the pixels
     assert (tmp_path / "eq28.png").stat().st_size > 10000 and len(list((tmp_path / "sweep").glob("*.dng"))) == 21
+
+
+def test_demosaicked_and_jpeg_supervision_are_what_train_trains_on(trained, tmp_path):
+    """`train --demosaic` (Fig. 6) drops the Bayer mask for all three demosaicked channels;
+    `--mode ldr --ldr-source jpeg` (Fig. 5) trains on images/ and a JPEG of another size is refused."""
+    from conftest import copy_scene
+
+    from rawtool.errors import RawtoolError
+    from rawtool.io.images import read_image, write_jpeg
+    from rawtool.scene import Scene
+
+    scene = copy_scene(trained, tmp_path / "s", "train*", ".train*")
+    m = train.run(scene, train.TrainOptions(steps=2, time_budget=0, holdout_every=4, demosaic=True), progress=False)
+    assert m["decisions"]["bayer_mask"]["value"] is False and "demosaicked" in m["decisions"]["bayer_mask"]["why"]
+    opts = train.TrainOptions(steps=2, time_budget=0, holdout_every=4, mode="ldr", ldr_source="jpeg")
+    m = train.run(scene, opts, progress=False)
+    assert m["decisions"]["ldr_targets"]["value"] == "jpeg"
+    p = train.prepare(Scene(scene.root), opts)
+    jpeg = read_image(scene.images_dir / "view_001.jpg")[..., :3]
+    k = p.names.index("view_001")
+    assert np.allclose(p.data.targets[p.train.index(k)].numpy(), jpeg)
+    write_jpeg(scene.images_dir / "view_001.jpg", np.zeros((10, 12, 3), np.uint8))
+    with pytest.raises(RawtoolError, match="view_001.jpg: 12×10, the raw frames are 64×48"):
+        train.prepare(Scene(scene.root), opts)
