@@ -12,6 +12,9 @@ POWER = 1.0
 # and at 0.1 the regulariser won on the `360` preset: all weight right in front of each camera,
 # held-out 6.7 dB after 600 steps, against 18.7 dB at 0.01 and 19.0 dB without (400 steps).
 REGULARISER_WEIGHTS = {"raw": 0.1, "ldr": 0.01}
+# The raw mode's rendering losses (`nerf.losses.rgb_loss`): the reweighted L2 of eq. 3 and the
+# alternatives of supplement §3.3.
+RGB_LOSSES = ("reweighted_l2", "reweighted_l1", "l2", "l1", "log_l2", "srgb_l2", "nll")
 
 
 @dataclass
@@ -24,6 +27,8 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
+    loss: str = "reweighted_l2"  # raw mode's rendering loss, one of RGB_LOSSES (ldr: always plain L2)
+    noise: tuple = ()  # (shot, read) of the data, normalised raw units: the "nll" loss's noise model
     epsilon: float = EPSILON
     power: float = POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"

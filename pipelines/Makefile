@@ -18,7 +18,16 @@ TRAIN_BUDGET ?= 170
 
 BATCH_ARGS ?=
 
-.PHONY: setup demo dark batch test bench clean-demo
+.PHONY: setup demo dark batch test bench clean-demo scene-index losses table2 miscalibration fig5 fig6 \
+	defocus-figure paper
+
+# The paper's results (README "Reproducing the paper"): each target writes results/NAME/
+# (CSV, Markdown, PNG) and prints its table beside the paper's. They run at a reduced size on a
+# CPU; FULL=1 runs the paper's scale (for a GPU machine: add TRAIN_ARGS="--device cuda").
+FULL  ?=
+PAPER := PYTHONPATH=$(ROOT) $(PY) $(ROOT)/pipelines/paper
+FULL_FLAG := $(if $(FULL),--full,)
+export TRAIN_ARGS
 
 $(VENV)/.installed: $(ROOT)/setup.cfg $(ROOT)/pyproject.toml
 	test -x $(PY) || python3 -m venv --system-site-packages $(VENV)
@@ -64,6 +73,42 @@ dark: setup
 ## --train.time-budget 300).
 batch: setup
 	$(RAWTOOL) batch $(SCENES) $(BATCH_ARGS)
+
+## The supplement's Table 3 for every scene folder under $(SCENES) (SCENES=DIR): camera,
+## images, size, shutter speeds, ISO, capture time, registered views, bounds, training, PSNR.
+scene-index: setup
+	$(PAPER)/scene_index.py $(SCENES)
+
+## §3.3: reweighted L2 and its (ε, p) sweep against the alternative losses, held-out PSNR by time.
+losses: setup
+	$(PAPER)/losses.py $(FULL_FLAG)
+
+## Table 2 (§5.3): the shutter sweep ∞ … 1/240 on the Lego-like object scene, noisy input vs LDR
+## NeRF vs RawNeRF, masked and unmasked PSNR and SSIM (∞, 1/30, 1/240 here; FULL=1: all seven).
+table2: setup
+	$(PAPER)/table2.py $(FULL_FLAG) $(TABLE2_ARGS)
+
+## §4.4 / Fig. 3: eq. 28 per Bayer channel on a DNG shutter sweep with a planted miscalibration,
+## and RawNeRF's learned per-shutter gains against the planted ones at ε = 1e-3 and 1e-2.
+miscalibration: setup
+	$(PAPER)/miscalibration.py $(FULL_FLAG)
+
+## §6.2 / Fig. 6: Bayer-masked against demosaicked supervision with hot pixels (colour noise).
+fig6: setup
+	$(PAPER)/fig6.py $(FULL_FLAG)
+
+## §6.1 / Fig. 5: LDR NeRF on camera JPEGs vs LDR NeRF on our sRGB vs RawNeRF.
+fig5: setup
+	$(PAPER)/fig5.py $(FULL_FLAG)
+
+## §7: focus pull and aperture sweep from the cached MPI (reuses fig6's trained scene when present).
+defocus-figure: setup
+	$(PAPER)/defocus_figure.py $(FULL_FLAG)
+
+## Every paper target above, one after another (about 2 hours on 2 CPU cores), then the scene
+## index of the scenes they made.
+paper: losses table2 miscalibration fig6 fig5 defocus-figure
+	$(PAPER)/scene_index.py $(ROOT)/results/*
 
 ## The test suite (CI runs exactly this).
 test: setup

@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from nerf.config import EPSILON, POWER, REGULARISER_WEIGHTS, TrainConfig
+from nerf.config import EPSILON, POWER, REGULARISER_WEIGHTS, RGB_LOSSES, TrainConfig
 from rawtool import locks
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
@@ -102,6 +102,13 @@ class TrainOptions(Options):
         min=0,
         max=1,
     )
+    loss: str = option(
+        TrainConfig.loss,
+        "Raw mode's rendering loss: reweighted_l2 (eq. 3, the paper's) or a §3.3 alternative: reweighted_l1, "
+        "l2, l1, log_l2 (log tone curve, then L2), srgb_l2 (unclipped sRGB curve, then L2), nll (Gaussian "
+        "likelihood of the noise model: shot/read from the DNG NoiseProfile or ingest's estimate).",
+        choices=RGB_LOSSES,
+    )
     epsilon: float = option(
         EPSILON,
         "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 suits very dark data.",
@@ -109,6 +116,17 @@ class TrainOptions(Options):
         min_open=True,
     )
     power: float = option(POWER, "p of that weight (eq. 18).", min=0)
+    demosaic: bool = option(
+        False,
+        "Raw mode on CFA data: supervise all three channels of the bilinearly demosaicked frames instead of "
+        "the measured channel only (the Bayer mask of §6.2; supplement Fig. 6's comparison).",
+    )
+    ldr_source: str = option(
+        "pipeline",
+        "--mode ldr targets: pipeline (the raw frames postprocessed by §4.3, one exposure) or jpeg (the "
+        "scene's camera JPEGs in images/, as a standard NeRF would use; supplement Fig. 5).",
+        choices=("pipeline", "jpeg"),
+    )
     batch_rays: int = option(TrainConfig.batch_rays, "Rays per training step.", min=1)
     eval_every_s: float = interval(TrainConfig.eval_every_s, "held-out evaluations", "--eval-every")
     checkpoint_every_s: float = interval(
@@ -150,14 +168,17 @@ class TrainOptions(Options):
                 kind = type(getattr(TrainConfig(), key)).__name__
                 raise RawtoolError(f"--set {key}={self.trainer[key]!r}: expected {kind}, as its default")
 
-    def train_config(self, space, width: int, height: int, snr: float | None) -> TrainConfig:
+    def train_config(self, space, width: int, height: int, snr: float | None, noise=None) -> TrainConfig:
         """The trainer's configuration: these options, the field sized for the space, the image
-        and the data's signal-to-noise ratio, then the `trainer` settings."""
+        and the data's signal-to-noise ratio, the noise model's (shot, read) for the nll loss,
+        then the `trainer` settings."""
         from nerf import trainer
 
         shared = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(TrainOptions)}
         cfg = TrainConfig(**{k: getattr(self, k) for k in shared})
         cfg = replace(cfg, time_budget=self.time_budget or None)
+        if self.loss == "nll" and self.mode == "raw":
+            cfg = replace(cfg, noise=tuple(float(v) for v in noise))
         return replace(trainer.sized(cfg, *trainer.field_size(space, width, height, snr)), **self.trainer)
 
 
@@ -177,6 +198,23 @@ def stage_name(mode: str) -> str:
     """The stage folder of a run: `train` for RawNeRF, `train_ldr` for the LDR baseline (so
     the two can sit side by side for `rawtool eval`)."""
     return "train" if mode == "raw" else "train_ldr"
+
+
+def camera_jpeg(scene: Scene, name: str, width: int, height: int) -> np.ndarray:
+    """The camera JPEG images/NAME.jpg as sRGB float32 H×W×3 for `--ldr-source jpeg`; one line
+    naming the file when it is missing or of another size than the raw frames."""
+    from rawtool.io.images import read_image
+
+    path = next((p for p in scene.image_files() if p.stem == name), None)
+    if path is None:
+        raise RawtoolError(f"{scene.images_dir / name}.jpg: no camera JPEG for this view; use --ldr-source pipeline")
+    rgb = read_image(path)[..., :3]
+    if rgb.shape[:2] != (height, width):
+        raise RawtoolError(
+            f"{path}: {rgb.shape[1]}×{rgb.shape[0]}, the raw frames are {width}×{height}; "
+            "resize the JPEGs or use --ldr-source pipeline"
+        )
+    return rgb.astype(np.float32)
 
 
 def signal_to_noise(frames, noise_profile) -> float | None:
@@ -201,9 +239,11 @@ def exposure_reason(mode: str, multi_exposure: bool) -> str:
     )
 
 
-def bayer_mask_reason(mode: str, linear: bool) -> str:
+def bayer_mask_reason(mode: str, linear: bool, demosaic: bool = False) -> str:
     if mode == "ldr":
         return "LDR baseline on sRGB images"
+    if demosaic and not linear:
+        return "--demosaic: all three channels of the bilinearly demosaicked frames supervised (Fig. 6), no mask"
     return "linear DNG: all three channels measured" if linear else "loss on the measured CFA channel only (§6.2)"
 
 
@@ -329,8 +369,12 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     ratio, shutter, raw_to_rgb = views.ratio, views.shutter, views.raw_to_rgb
     raw_mode, multi = opts.mode == "raw", views.multi_exposure
 
-    if raw_mode:
+    if raw_mode and opts.demosaic and not linear:
+        targets = torch.stack([demosaic_bilinear(f, pattern) for f in stack])
+    elif raw_mode:
         targets = stack
+    elif opts.ldr_source == "jpeg":
+        targets = torch.from_numpy(np.stack([camera_jpeg(scene, names[i], w, h) for i in range(len(names))]))
     else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
         white, srgb = None, []
         for f, img in zip(frame, stack):
@@ -350,7 +394,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         cameras=type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], w, h),
         targets=targets[sel],
         mask=mask[sel] if mask.dim() == 3 else mask,
-        pattern=pattern if (raw_mode and not linear) else None,
+        pattern=pattern if (raw_mode and not linear and not opts.demosaic) else None,
         ratio=ratio[sel] if multi and raw_mode else None,
         shutter=shutter[sel] if multi and raw_mode else None,
     )
@@ -388,12 +432,17 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         return {"psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores]))}
 
     ingested = IngestOutput.read(scene)
+    if opts.loss == "nll" and raw_mode and not ingested.noise_profile:
+        raise RawtoolError(
+            f"{scene.root / 'ingest'}: --loss nll needs a noise model "
+            "(a DNG NoiseProfile or ingest's estimate) and ingest found none; choose another --loss"
+        )
     snr = signal_to_noise(stack[train_idx], ingested.noise_profile)
     noisy = [psnr(*aligned_srgb(noisy_rgb[i], t, raw_to_rgb)) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
         space,
-        opts.train_config(space, w, h, snr),
+        opts.train_config(space, w, h, snr, ingested.noise_profile),
         evaluate,
         names,
         train_idx,
@@ -458,7 +507,15 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         if p.left_out:
             wr.warn(p.left_out)
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
-        wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear))
+        wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear, opts.demosaic))
+        if opts.mode == "ldr":
+            wr.decide(
+                "ldr_targets",
+                opts.ldr_source,
+                "the camera JPEGs of images/ (Fig. 5)"
+                if opts.ldr_source == "jpeg"
+                else "the raw frames postprocessed by §4.3 at the first frame's exposure",
+            )
         wr.decide("saturation_mask", p.saturated > 0, saturation_reason(p.saturated))
         wr.decide(
             "space",
