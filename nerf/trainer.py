@@ -145,14 +145,32 @@ def field_size(space, width: int, height: int, snr: float | None = None, longest
     wide scored 20.83 dB against 20.72 at 256 for 1.4× the step time: the cap stays 256.
     Dark preset (SNR 3.2, benchmarks/nerf_speed.py), without TV: colour (256, 192, 64) 12.9 dB
     after 180 s; (128, 96, 16) 17.4 dB after 180 s as it fits the noise.
-    A contracted 360° cube gets `longest`/2 per axis."""
+
+    A contracted 360° cube gets `longest` per axis, density at half, with SAMPLING_360's
+    samples (a finer grid needs samples closer than its cells: see there); noisy data gets the
+    same total variation as in NDC (carried over, not measured on 360° scenes)."""
     if space.to_dict()["kind"] != "ndc":
-        return (longest // 2,) * 3, 0.5, 0.0
+        return (longest,) * 3, 0.5, 0.0 if snr is None or snr >= LOW_SNR else LOW_SNR_TV
     scale = min(1.0, longest / max(width, height))
     x, y = max(2, round(width * scale)), max(2, round(height * scale))
     if snr is None or snr >= LOW_SNR:
         return (x, y, 64), 0.5, 0.0
     return (x, y, 16), (0.5, 0.5, 4.0), LOW_SNR_TV
+
+
+# Sampling in the contracted 360° space. Measured on the `360` preset (28 views of 240×180,
+# true poses, 1000 steps, held-out PSNR; noisy input 28.94 dB): the NDC defaults (32 samples,
+# occupancy 64³, colour 128³) 18.49 dB; 64 samples and occupancy 128³ 19.79; + 32 importance
+# samples 20.33; + colour 256³ 21.31 dB (SSIM 0.51 → 0.69) for 2.7× the step time. Without
+# importance samples a finer grid lost (colour VM 384³ 11.5 dB, density 128³ 16.7 dB): 32 samples
+# along a ray lie 2 cells of 128³ apart, and the vertices between them never learn.
+SAMPLING_360 = {"samples_per_ray": 64, "occupancy_resolution": (128, 128, 128), "importance_samples": 32}
+
+
+def sampling_for(space) -> dict:
+    """TrainConfig fields of the space's sampling: SAMPLING_360 for a contracted space, else
+    none (the defaults, tuned in NDC)."""
+    return {} if space.to_dict()["kind"] == "ndc" else dict(SAMPLING_360)
 
 
 def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.0) -> TrainConfig:

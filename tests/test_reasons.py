@@ -1,5 +1,6 @@
 """The reasons recorded with the stages' decisions: small pure functions, each branch."""
 
+from nerf.config import TrainConfig
 from rawtool.stages import bounds, defocus, evaluate, poses, render, tonemap, train
 from rawtool.stages.bounds import BoundsOptions
 
@@ -17,6 +18,19 @@ def test_train_reasons():
     assert "total variation 0.1" in noisy and "(noise: NoiseProfile tag)" in noisy and "≤ 256" in noisy
     assert "total variation" not in clean and "≤ 256" in clean
     assert train.field_reason(3.2, 12, {"resolution": (8, 8, 8)}) == "set by --set resolution=…"
+    assert "256³" in train.field_reason(20.0, 12, {}, layout="360") and "disparity" not in train.field_reason(
+        3.2, 12, {}, tv=0.1, layout="360"
+    )
+    assert train.sampling_reason("forward", {}).startswith("NDC")
+    assert "32 more drawn" in train.sampling_reason("360", {})
+    assert train.sampling_reason("360", {"importance_samples": 0}).endswith("importance_samples set by --set")
+    assert train.regulariser_reason(TrainConfig(mode="ldr"), train.TrainOptions()).startswith(
+        "weight_variance, weight 0.01, the ldr mode's default"
+    )
+    assert "(--regulariser-weight)" in train.regulariser_reason(
+        TrainConfig(), train.TrainOptions(regulariser_weight=0.3)
+    )
+    assert train.regulariser_reason(TrainConfig(regulariser="none"), train.TrainOptions()).startswith("no weight")
     assert train.holdout_reason(train.TrainOptions(holdout=("a",))) == "named views"
     assert train.holdout_reason(train.TrainOptions(holdout_every=4)) == "every 4th view"
 
@@ -85,3 +99,18 @@ def test_heldout_views_are_scored_at_a_bounded_size():
     assert train.block_mean(image, 1) is image
     assert train.eval_size_reason((240, 180), 240, 180) == "held-out views scored at full size"
     assert "at 252×189" in train.eval_size_reason((252, 189), 504, 378)
+
+
+def test_train_config_of_a_360_space():
+    import torch
+
+    from nerf.rays import ContractedSpace
+    from nerf.trainer import SAMPLING_360
+
+    space = ContractedSpace(torch.zeros(3), 1.0, 0.05)
+    cfg = train.TrainOptions().train_config(space, 240, 180, 20.0)
+    assert cfg.resolution == (256, 256, 256) and cfg.tv_weight == 0.0
+    assert {k: getattr(cfg, k) for k in SAMPLING_360} == SAMPLING_360
+    assert train.TrainOptions().train_config(space, 240, 180, 3.0).tv_weight > 0  # noisy: TV, as in NDC
+    mine = train.TrainOptions(trainer={"importance_samples": 0}).train_config(space, 240, 180, 20.0)
+    assert mine.importance_samples == 0 and mine.samples_per_ray == SAMPLING_360["samples_per_ray"]
