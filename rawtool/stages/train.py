@@ -35,6 +35,8 @@ from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, StageWriter, fingerprint, manifests_input
 
 MODES = ("raw", "ldr")
+# The TrainConfig fields the `sampling` decision records.
+SAMPLING_KEYS = ("samples_per_ray", "occupancy_resolution", "importance_samples")
 
 
 def parse_settings(items) -> dict:
@@ -179,7 +181,8 @@ class TrainOptions(Options):
         cfg = replace(cfg, time_budget=self.time_budget or None)
         if self.loss == "nll" and self.mode == "raw":
             cfg = replace(cfg, noise=tuple(float(v) for v in noise))
-        return replace(trainer.sized(cfg, *trainer.field_size(space, width, height, snr)), **self.trainer)
+        sized = trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
+        return replace(sized, **{**trainer.sampling_for(space), **self.trainer})
 
 
 @dataclass
@@ -263,23 +266,44 @@ def saturation_reason(saturated: int) -> str:
 
 
 def field_reason(
-    snr: float | None, low_snr: float, settings: dict, noise_model: str | None = None, tv: float = 0.0
+    snr: float | None,
+    low_snr: float,
+    settings: dict,
+    noise_model: str | None = None,
+    tv: float = 0.0,
+    layout: str = "forward",
 ) -> str:
     """Why the field has its size; `noise_model` says where the SNR's noise came from (ingest's
     `noise_model`: the NoiseProfile tag or the estimate from the data); `tv` the total-variation
     weight on the grids (`nerf.trainer.field_size` gives LOW_SNR_TV to noisy data)."""
     if "resolution" in settings:
         return "set by --set resolution=…"
-    cap = "x, y at the image's pixels (longest side ≤ 256: 504 px gained 0.1 dB on fern for 1.4× the step time)"
+    if layout == "forward":
+        cap = "x, y at the image's pixels (longest side ≤ 256: 504 px gained 0.1 dB on fern for 1.4× the step time)"
+        coarse_z = ", 16 in disparity"
+    else:
+        cap = "256³ over the contracted cube, density 128³ (on the 360 preset +1 dB over 128³ at 1000 steps)"
+        coarse_z = ""
     if snr is None:
         return f"no NoiseProfile tag and no noise estimated from the data: colour {cap}"
     source = f" (noise: {noise_model})" if noise_model else ""
     if snr < low_snr:
         return (
-            f"SNR {snr:.1f}{source} < {low_snr:g}: colour {cap}, 16 in disparity, total variation {tv:g} on both"
+            f"SNR {snr:.1f}{source} < {low_snr:g}: colour {cap}{coarse_z}, total variation {tv:g} on both"
             " grids to average the noise (on dark fern +0.85 dB over a 4× coarser colour grid)"
         )
     return f"SNR {snr:.1f}{source}: colour {cap}"
+
+
+def sampling_reason(layout: str, settings: dict) -> str:
+    if layout == "forward":
+        return "NDC: samples uniform in disparity, culled by the occupancy grid"
+    set_here = sorted(k for k in SAMPLING_KEYS if k in settings)
+    return (
+        "360°: 64 samples uniform in the contracted distance between the scene's bounds, culled by a 128³ "
+        "occupancy grid, then 32 more drawn from their weights (on the 360 preset +1.8 dB at 1000 steps)"
+        + (f"; {', '.join(set_here)} set by --set" if set_here else "")
+    )
 
 
 def holdout_reason(opts: TrainOptions) -> str:
@@ -525,7 +549,12 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         wr.decide(
             "field_resolution",
             {"colour": list(cfg.resolution), "density_ratio": cfg.field_options.get("density_ratio")},
-            field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight),
+            field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight, p.layout),
+        )
+        wr.decide(
+            "sampling",
+            {k: getattr(cfg, k) for k in SAMPLING_KEYS},
+            sampling_reason(p.layout, opts.trainer),
         )
         weight = trainer.regulariser_weight(cfg, 1.0)
         wr.decide("regulariser", {"kind": cfg.regulariser, "weight": weight}, regulariser_reason(cfg, opts))
