@@ -7,6 +7,7 @@ Every writer is atomic (temp file beside the target, then rename). Arrays are H�
 import json
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +124,16 @@ def image_header(path) -> tuple[int, int, int]:
     return int(spec.width), int(spec.height), orientation if 1 <= orientation <= 8 else 1
 
 
+def read_frame(path) -> np.ndarray:
+    """An 8-bit RGB image as written (H×W×3 uint8), e.g. a rendered PNG read back for a video."""
+    inp = open_image(path)
+    try:
+        pixels = decode_pixels(inp, path, "uint8")
+    finally:
+        inp.close()
+    return pixels.reshape(pixels.shape[0], pixels.shape[1], -1)[..., :3]
+
+
 def read_photo(path) -> np.ndarray:
     """A photo (JPEG, PNG, any 8/16-bit image) as stored, not reoriented: H×W×3 float32 codes
     in [0, 1] (display-encoded, as the file holds them). Grey images become three equal
@@ -156,16 +167,20 @@ def video_encoder() -> tuple[str, str] | None:
 
 
 def write_mp4(path, frames, fps: float = 24.0, encoder: str | None = None) -> None:
-    """Write uint8 H×W×3 frames as an H.264 MP4 (yuv420p, quality crf 18), padding odd sizes
-    by one edge pixel (yuv420p needs even ones). `encoder` is the ffmpeg path (default:
-    `video_encoder()`)."""
-    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
+    """Write uint8 H×W×3 frames (any iterable: they are streamed into ffmpeg one at a time, so
+    a long sequence of large frames needs the memory of one) as an H.264 MP4 (yuv420p, quality
+    crf 18), padding odd sizes by one edge pixel (yuv420p needs even ones). `encoder` is the
+    ffmpeg path (default: `video_encoder()`)."""
+    frames = iter(frames)
+    first = next(frames, None)
+    if first is None:
+        raise ValueError(f"{path}: no frames")
     if encoder is None:
         found = video_encoder()
         if found is None:
             raise RawtoolError(f"{path}: no ffmpeg to write MP4 (pip install imageio-ffmpeg, or put ffmpeg on PATH)")
         encoder = found[1]
-    h, w = frames[0].shape[:2]
+    h, w = np.asarray(first).shape[:2]
     ph, pw = h + h % 2, w + w % 2
     cmd = [
         encoder,
@@ -192,8 +207,27 @@ def write_mp4(path, frames, fps: float = 24.0, encoder: str | None = None) -> No
         "-movflags",
         "+faststart",
     ]
-    with atomic_path(Path(path)) as tmp:
-        data = b"".join(np.pad(f, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge").tobytes() for f in frames)
-        r = subprocess.run(cmd + ["-f", "mp4", str(tmp)], input=data, capture_output=True)
-        if r.returncode != 0:
-            raise RawtoolError(f"{path}: ffmpeg failed ({r.stderr.decode(errors='replace').strip()[-200:]})")
+    with atomic_path(Path(path)) as tmp, tempfile.TemporaryFile() as log:
+        proc = subprocess.Popen(cmd + ["-f", "mp4", str(tmp)], stdin=subprocess.PIPE, stderr=log)
+
+        def put(frame) -> None:
+            frame = np.asarray(frame, dtype=np.uint8)
+            if frame.shape[:2] != (h, w):
+                raise ValueError(f"{path}: frame of {frame.shape[1]}×{frame.shape[0]} in a {w}×{h} sequence")
+            proc.stdin.write(np.pad(frame, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge").tobytes())
+
+        try:
+            put(first)
+            del first  # held no longer than the others
+            for frame in frames:
+                put(frame)
+            proc.stdin.close()
+        except BrokenPipeError:
+            pass  # ffmpeg stopped: its exit status and message say why
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        if proc.wait() != 0:
+            log.seek(0)
+            raise RawtoolError(f"{path}: ffmpeg failed ({log.read().decode(errors='replace').strip()[-200:]})")

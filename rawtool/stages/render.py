@@ -166,7 +166,7 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
     import torch
 
     from nerf.views import render_image
-    from rawtool.io.images import video_encoder, write_exr, write_mp4, write_png
+    from rawtool.io.images import read_frame, video_encoder, write_exr, write_mp4, write_png
     from rawtool.progress import progress as progress_bar
     from rawtool.raw.tonemap import tonemap
     from rawtool.stages.views import check_device, load_trained
@@ -190,7 +190,7 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
         wr.record_inputs(STAGE.inputs(scene))
         rays, seconds, written = 0, 0.0, {}
         for set_name, cams, names, is_path in sets:
-            pngs = []
+            pngs = []  # paths: the MP4 reads the frames back from disk, one at a time
             for k, name in enumerate(progress_bar(names, f"render {set_name}", "frame", progress)):
                 t0 = time.perf_counter()
                 out = render_image(model, cams, k, chunk=opts.chunk)
@@ -220,13 +220,13 @@ def run(scene: Scene, opts: RenderOptions | None = None, progress: bool = True) 
                 write_exr(path("depth"), out["depth"], opts.half, {**attrs, "space": model.space.to_dict()["kind"]})
                 write_exr(path("opacity"), out["opacity"], opts.half, attrs)
                 write_png(path("png"), png)
-                pngs.append(png)
+                pngs.append(path("png"))
                 done += 1
                 if done == 1 and total > 1:  # one frame on disk: the others' size is known
                     wr.require_space(allocated_bytes([wr.dir()]) * (total - 1), f"{total - 1} more frames")
             written[set_name] = len(names)
             if is_path and encoder is not None:
-                write_mp4(wr.path("video", set=set_name), pngs, opts.fps, encoder[1])
+                write_mp4(wr.path("video", set=set_name), map(read_frame, pngs), opts.fps, encoder[1])
         wr.decide(
             "exposure",
             white if hdr else None,
