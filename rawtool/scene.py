@@ -72,6 +72,7 @@ ARTIFACTS = {
         "sparse": "sparse/0",
         "transforms": "transforms.json",
         "previews": "previews/{view}.jpg",
+        "images": "images/{file}",  # camera images turned into their raw frames' orientation
     },
     "bounds": {
         "bounds": "bounds.json",

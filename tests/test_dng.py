@@ -446,3 +446,24 @@ def test_leica_truncated_file_raises_one_clear_error():
     path = _real("leica_m10_truncated.dng")
     with _raises(path, "file is truncated"):
         read_pixels(path, read_metadata(path))
+
+
+@pytest.mark.parametrize("sidecar_value", [6, "Rotate 90 CW", None])
+def test_orientation_from_the_tag_or_an_exiftool_sidecar(tmp_path, sidecar_value):
+    """The DNG Orientation tag (IFD0) as a code 1-8, or exiftool's value for it (its name without
+    -n, the code with -n); a value that is neither is a warning and 1."""
+    from rawtool.io.dng import read_layout
+
+    path = tmp_path / "a.dng"
+    _write(path, orientation=8)
+    assert read_metadata(path).orientation == 8 and read_layout(path) == (60, 40, 8)
+    if sidecar_value is None:
+        _write(path, orientation=None)
+        assert read_metadata(path).orientation == 1
+        return
+    sidecar = tmp_path / "a.json"
+    sidecar.write_text(json.dumps([SIDECAR | SIDECAR_STYLES["exiftool -json"] | {"Orientation": sidecar_value}]))
+    assert read_metadata(path, sidecar).orientation == 6 and read_layout(path, sidecar)[2] == 6
+    sidecar.write_text(json.dumps([SIDECAR | SIDECAR_STYLES["exiftool -json"] | {"Orientation": "Sideways"}]))
+    meta = read_metadata(path, sidecar)
+    assert meta.orientation == 1 and any("Orientation 'Sideways'" in w for w in meta.warnings)

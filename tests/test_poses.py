@@ -378,3 +378,83 @@ def test_no_images_at_all(tmp_path):
     (tmp_path / "empty").mkdir()
     assert_one_line_error(run_cli("poses", tmp_path / "empty"), "no images")
     assert_one_line_error(run_cli("poses", tmp_path / "missing"), "no such scene folder")
+
+
+# -- orientation -------------------------------------------------------------------------------------
+
+
+def set_dng_orientation(path, code: int) -> None:
+    """Overwrite a DNG's Orientation tag in place (synth writes one, 1)."""
+    import tifffile
+
+    with tifffile.TiffFile(path, mode="r+b") as tif:
+        tif.pages.first.tags["Orientation"].overwrite(code)
+
+
+def write_tagged_jpeg(path, pixels, code: int) -> None:
+    """A JPEG whose EXIF Orientation is `code` (how a phone stores a portrait shot)."""
+    import OpenImageIO as oiio
+
+    out = oiio.ImageOutput.create(str(path))
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "uint8")
+    spec.attribute("Orientation", code)
+    spec.attribute("Compression", "jpeg:95")
+    assert out.open(str(path), spec) and out.write_image(np.ascontiguousarray(pixels)) and out.close()
+
+
+def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, tmp_path):
+    """A phone's mix: portrait shots whose raw frames are tagged Orientation 6 (pixels in the
+    sensor's landscape), their JPEGs either turned upright by the app (pixels rotated, no tag)
+    or stored as the sensor's with tag 6, and one JPEG turned the other way yet tagged so that it
+    shows as stored. COLMAP, which reads pixels as stored, is given every image in its raw
+    frame's pixel orientation, so the poses are those of the untouched scene (the known rotation
+    undone before COLMAP: no rotation left between the two), and fit the raw data."""
+    from conftest import copy_scene
+
+    from rawtool.io.images import image_header, read_frame
+    from rawtool.orientation import exif_orient
+
+    plain = copy_scene(photos_scene, tmp_path / "plain")
+    mixed = copy_scene(photos_scene, tmp_path / "mixed")
+    expected = {}
+    for k, jpg in enumerate(sorted(mixed.images_dir.glob("*.jpg"))):
+        stored = read_frame(jpg)
+        if k % 3 == 1:  # upright pixels, no tag: turned back by 8 (90° anticlockwise)
+            set_dng_orientation(mixed.raw_dir / f"{jpg.stem}.dng", 6)
+            write_jpeg(jpg, exif_orient(stored, 6))
+            expected[jpg.name] = 8
+        elif k % 3 == 2:  # the sensor's pixels with tag 6: as they are
+            set_dng_orientation(mixed.raw_dir / f"{jpg.stem}.dng", 6)
+            write_tagged_jpeg(jpg, stored, 6)
+        elif k == 3:  # turned anticlockwise, tagged 6: shows as stored, and the raw frame is untagged
+            write_tagged_jpeg(jpg, exif_orient(stored, 8), 6)
+            expected[jpg.name] = 6
+    assert image_header(mixed.images_dir / "view_001.jpg")[:2] == (120, 160)
+    a = stage.run(plain, stage.PosesOptions(), progress=False)
+    b = stage.run(mixed, stage.PosesOptions(), progress=False)
+    assert b["decisions"]["orientation"]["value"] == expected, b["decisions"]["orientation"]
+    assert "orientation" in a["decisions"] and a["decisions"]["orientation"]["value"] == {}
+    assert a["figures"]["registered"] == b["figures"]["registered"] == 10
+    ca, cb = (stage.PosesOutput.cameras(s) for s in (plain, mixed))
+    assert (cb.width, cb.height) == (160, 120)  # COLMAP saw the raw frames' landscape pixels
+    assert abs(cb.fx / ca.fx - 1) < 0.05  # COLMAP on re-encoded 160×120 JPEGs: ±3 %
+    e = g.pose_errors(cb.select(ca.names).c2w, ca.c2w)
+    assert e["rotation_error_deg"].max() < 0.5, e["rotation_error_deg"]
+    assert e["position_error"].max() < 0.02 * e["spread"]
+    turned = mixed.stage_dir("poses") / "images" / "view_001.jpg"
+    assert image_header(turned)[:2] == (160, 120)
+    assert json.loads(mixed.artifact("poses", "cameras").read_text())["views"][1]["file"] == "poses/images/view_001.jpg"
+
+
+def test_a_jpeg_turned_without_a_tag_is_one_line(photos_scene, tmp_path):
+    from conftest import copy_scene
+
+    from rawtool.io.images import read_frame
+    from rawtool.orientation import exif_orient
+
+    scene = copy_scene(photos_scene, tmp_path / "s")
+    jpg = scene.images_dir / "view_002.jpg"
+    write_jpeg(jpg, exif_orient(read_frame(jpg), 6))
+    r = run_cli("poses", scene.root)
+    assert_one_line_error(r, "view_002.jpg: 120×160 once turned into its raw frame's orientation")
+    assert_nothing_written(scene.root)

@@ -16,6 +16,7 @@ from conftest import assert_one_line_error, run_cli, shared_data
 
 from rawtool.errors import RawtoolError
 from rawtool.io.images import read_exr, read_image, write_jpeg, write_png
+from rawtool.orientation import exif_orient, oriented_size
 from rawtool.raw.align import psnr
 from rawtool.raw.cfa import mosaic, parse_cfa
 from rawtool.raw.colour import neutral_for_d65, rgb_to_raw_matrix
@@ -24,9 +25,7 @@ from rawtool.raw.tonemap import linear_rgb_array, srgb_encode
 from rawtool.scene import Scene
 from rawtool.stages import bounds, ingest, poses, synth
 from rawtool.synth.unprocess import (
-    exif_orient,
     lanczos,
-    oriented_size,
     resample_matrix,
     resize,
     srgb_decode,

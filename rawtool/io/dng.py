@@ -31,6 +31,7 @@ import rawpy
 import tifffile
 
 from rawtool.errors import RawtoolError
+from rawtool.orientation import parse as parse_orientation
 from rawtool.raw.cfa import CFA_PATTERNS, cfa_name, parse_cfa
 from rawtool.scene import atomic_path
 
@@ -94,6 +95,7 @@ METADATA_TAGS = (
     "Make",
     "Model",
     "UniqueCameraModel",
+    "Orientation",
 )
 TEXT_TAGS = {"Make", "Model", "UniqueCameraModel"}
 EXIFTOOL_NAMES = {"ISO": "ISOSpeedRatings", "PhotographicSensitivity": "ISOSpeedRatings"}
@@ -121,6 +123,7 @@ class RawMetadata:
     camera: str
     compression: int
     tag_source: str
+    orientation: int = 1  # the DNG Orientation tag (IFD0; 1 when absent): how the stored pixels are shown
     warnings: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
@@ -203,12 +206,14 @@ def write_dng(
     make="rawtool",
     model="synthetic",
     active_area=None,
+    orientation=1,
 ) -> None:
     """Write the uint16 H×W `mosaic` (the whole sensor) as a CFA DNG 1.4, atomically.
 
     `cfa_pattern` (a name such as 'RGGB' or a channel-index array) and `black_level` (scalar or
     2×2) are relative to the ActiveArea origin, as DNG stores them; `active_area` is
-    (top, left, bottom, right), default the whole mosaic. ExposureTime and ISOSpeedRatings go
+    (top, left, bottom, right), default the whole mosaic; `orientation` the Orientation tag
+    (1-8, how the stored pixels are shown). ExposureTime and ISOSpeedRatings go
     in IFD0. A tag argument given as None (an illuminant too) is left out, for fixtures of
     incomplete files. rawpy reads the pixels back bit-exact.
     """
@@ -224,6 +229,7 @@ def write_dng(
 
     entries = [  # (code, tifffile type, values); None values are left out
         (254, "I", [0]),  # NewSubfileType: the main image
+        (274, "H", one(orientation)),  # Orientation
         (50706, "B", [1, 4, 0, 0]),  # DNGVersion
         (50707, "B", [1, 1, 0, 0]),  # DNGBackwardVersion
         (50708, "s", f"{make} {model}"),  # UniqueCameraModel
@@ -309,7 +315,8 @@ def _file_tags(tiff, path) -> dict:
         for name in ("ExposureTime", "ISOSpeedRatings")
         if name in exif
     }
-    return tags | _ifd_tags(ifd0, METADATA_TAGS) | _ifd_tags(raw, LAYOUT_TAGS + METADATA_TAGS)
+    shown = _ifd_tags(ifd0, ("Orientation",))  # IFD0's alone (DNG spec): a raw SubIFD's would not count
+    return tags | _ifd_tags(ifd0, METADATA_TAGS) | _ifd_tags(raw, LAYOUT_TAGS + METADATA_TAGS) | shown
 
 
 def _ifd_tags(page, names) -> dict:
@@ -385,6 +392,7 @@ def _parse_metadata(tags, path, source, warnings) -> RawMetadata:
     if iso is None:
         warnings.append(f"{path}: no ISO (ISOSpeedRatings missing or 0)")
     noise = _values(tags, "NoiseProfile", path)
+    orientation = _orientation(tags, path, warnings)
     baseline = _values(tags, "BaselineExposure", path, (1,))
     return RawMetadata(
         path=path,
@@ -404,8 +412,33 @@ def _parse_metadata(tags, path, source, warnings) -> RawMetadata:
         camera=_camera(tags),
         compression=int(tags.get("Compression", [1])[0]),
         tag_source=source,
+        orientation=orientation,
         warnings=warnings,
     )
+
+
+def _orientation(tags, path, warnings) -> int:
+    """The Orientation tag as a code 1-8 (1 when absent; a warning and 1 when it is none)."""
+    if "Orientation" not in tags:
+        return 1
+    code = parse_orientation(tags["Orientation"])
+    if code is None:
+        warnings.append(f"{path}: Orientation {tags['Orientation']!r} is not a code 1-8: taken as 1 (as stored)")
+    return code or 1
+
+
+def read_layout(path, sidecar=None) -> tuple[int, int, int]:
+    """(width, height, Orientation) of a raw file's visible area, from its header (the
+    orientation from `sidecar` when it has one): what `rawtool poses` needs to turn camera JPEGs
+    into the raw frames' pixel orientation, without the rest of the metadata."""
+    path = str(path)
+    with _open_tiff(path) as (tiff, _):
+        tags = _file_tags(tiff, path)
+    if sidecar is not None:
+        tags |= {k: v for k, v in _sidecar_tags(sidecar).items() if k == "Orientation"}
+    linear = bool(tags["PhotometricInterpretation"][0] == LINEAR_RAW)
+    top, left, bottom, right, _ = _visible_area(tags, path, linear)
+    return right - left, bottom - top, _orientation(tags, path, [])
 
 
 def _values(tags, name, path, counts=(), required=None) -> np.ndarray | None:

@@ -32,6 +32,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from rawtool import orientation
 from rawtool.cameras import Cameras
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
@@ -178,6 +179,86 @@ def _check_images(files: list[Path]) -> tuple[int, int]:
                 f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
             )
     return sizes[first]
+
+
+def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
+    """Per camera image (by file name), how to turn it into its raw frame's pixel orientation:
+    {turn (an EXIF code, `orientation.to_raw`), tag (the image's EXIF Orientation), raw_tag (its
+    raw frame's Orientation, None without a raw frame: the image is taken as stored, as COLMAP
+    reads it)}. The raw frame is the one of the same stem, in any case. One-line errors for an
+    image whose turned shape does not fit its raw frame's, or images of several sizes."""
+    from rawtool.io.dng import read_layout
+    from rawtool.io.images import image_header
+
+    raws = {p.stem.lower(): p for p in scene.raw_files()}
+    turns, sizes = {}, {}
+    for f in files:
+        width, height, tag = image_header(f)
+        raw = raws.get(f.stem.lower())
+        if raw is None:
+            turns[f.name] = {"turn": 1, "tag": tag, "raw_tag": None}
+            sizes[f] = (width, height)
+            continue
+        raw_w, raw_h, raw_tag = read_layout(raw, scene.sidecar(raw))
+        turn = orientation.to_raw(tag, raw_tag)
+        w, h = orientation.oriented_size(width, height, turn)
+        if abs(w / h - raw_w / raw_h) > 0.01 * raw_w / raw_h:
+            raise RawtoolError(
+                f"{f}: {w}×{h} once turned into its raw frame's orientation (JPEG Orientation {tag}, "
+                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the JPEG was turned "
+                "without an EXIF tag saying so; re-export it with its tag, or give the DNG its Orientation"
+            )
+        turns[f.name] = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
+        sizes[f] = (w, h)
+    first = files[0]
+    for f, size in sizes.items():
+        if size != sizes[first]:
+            raise RawtoolError(
+                f"{f}: size {size[0]}×{size[1]} (in its raw frame's orientation) differs from {first.name} "
+                f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
+            )
+    return turns
+
+
+def orientation_reason(turns: dict[str, dict]) -> str:
+    """The `orientation` decision's why: which images were turned, and the tags seen."""
+    tags = sorted({(t["tag"], t["raw_tag"]) for t in turns.values()}, key=str)
+    seen = ", ".join(f"JPEG {a} / raw {'-' if b is None else b}" for a, b in tags)
+    turned = [n for n, t in turns.items() if t["turn"] != 1]
+    if not turned:
+        return (
+            f"every image's pixels are stored in its raw frame's orientation (Orientation tags: {seen}): "
+            "COLMAP reads them as they are"
+        )
+    return (
+        f"{len(turned)} of {len(turns)} image(s) stored in another orientation than their raw frame's pixels "
+        f"(Orientation tags: {seen}): turned into it in poses/images/ (the others linked there), as COLMAP "
+        "reads pixels as stored and the poses must fit the raw data"
+    )
+
+
+def _turned_images(w: StageWriter, files: list[Path], turns: dict[str, dict]) -> list[Path]:
+    """The images in their raw frames' pixel orientation: the originals when none needs a turn,
+    else all of them in poses/images/ (turned ones re-encoded, JPEG quality 95; the others
+    hard-linked, or copied where links fail)."""
+    from rawtool.io.images import read_frame, write_png
+
+    if all(t["turn"] == 1 for t in turns.values()):
+        return files
+    out = []
+    for f in files:
+        target = w.path("images", file=f.name)
+        turn = turns[f.name]["turn"]
+        if turn == 1:
+            try:
+                os.link(f, target)
+            except OSError:
+                shutil.copyfile(f, target)
+        else:
+            pixels = orientation.exif_orient(read_frame(f), turn)
+            (write_png if f.suffix.lower() == ".png" else write_jpeg)(target, pixels)
+        out.append(target)
+    return out
 
 
 def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:
@@ -391,8 +472,7 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
     if n_images < MIN_IMAGES:
         where = scene.images_dir if files else scene.raw_dir
         raise RawtoolError(f"{where}: {n_images} image(s); poses need at least {MIN_IMAGES} overlapping views")
-    if files:
-        width, height = _check_images(files)
+    turns = image_turns(scene, files) if files else {}
 
     matcher = (
         cfg.matcher if cfg.matcher != "auto" else ("exhaustive" if n_images <= EXHAUSTIVE_MAX_IMAGES else "sequential")
@@ -413,6 +493,11 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
             )
         else:
             w.decide("images", "images", f"{len(files)} camera images in {scene.rel(scene.images_dir)}/")
+            files = _turned_images(w, files, turns)
+            width, height = _check_images(files)
+            w.decide(
+                "orientation", {n: t["turn"] for n, t in turns.items() if t["turn"] != 1}, orientation_reason(turns)
+            )
         if shipped:
             w.decide("colmap", "forced", "the scene ships poses, but --force asked for a COLMAP run")
         image_dir = files[0].parent

@@ -28,6 +28,7 @@ from rawtool.errors import RawtoolError
 from rawtool.io import colmap
 from rawtool.io.dng import write_dng
 from rawtool.io.images import image_header, read_photo, write_exr, write_jpeg, write_png
+from rawtool.orientation import exif_orient, oriented_size
 from rawtool.progress import progress as progress_bar
 from rawtool.raw.cfa import parse_cfa
 from rawtool.raw.noise import gaussian_blur, noise_profile
@@ -38,9 +39,7 @@ from rawtool.synth.render import render_view
 from rawtool.synth.unprocess import (
     Sensor,
     camera_to_dn,
-    exif_orient,
     linear_to_camera,
-    oriented_size,
     resize,
     srgb_decode,
 )

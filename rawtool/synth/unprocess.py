@@ -1,7 +1,7 @@
 """Unprocessing (Brooks et al. 2019, "Unprocessing images for learned raw denoising", the
 supplement's ref. [3]): display images back to camera raw, the inverse of §4.3's pipeline.
 The pure numerics of `rawtool synth`: the sensor model both its paths share (procedural
-radiance and `--from-photos`), and the photo-side steps (EXIF orientation, antialiased
+radiance and `--from-photos`), and the photo-side steps (antialiased
 resize, the inverse sRGB curve).
 
 Conventions: `display` images are H×W×3 float32 sRGB-encoded values in [0, 1] (a photo's
@@ -9,7 +9,7 @@ codes divided by their maximum); `linear` images are H×W×3 float32 linear sRGB
 `camera` images are H×W×3 float32 camera raw RGB at the normalised raw scale (eq. 22 units:
 black = 0, white level = 1), not white-balanced; mosaics are H×W; `pattern` is a 2×2 array of
 CFA channel indices (`rawtool.raw.cfa`); `black` a 2×2 array of black levels in digital
-numbers. EXIF orientations are the EXIF/TIFF `Orientation` codes 1-8 (1: as stored).
+numbers.
 """
 
 from __future__ import annotations
@@ -37,30 +37,6 @@ def srgb_decode(display: np.ndarray) -> np.ndarray:
     t = d.dtype.type
     power = ((np.maximum(d, t(SRGB_DISPLAY_LIMIT)) + t(0.055)) / t(1.055)) ** t(2.4)
     return np.where(d <= t(SRGB_DISPLAY_LIMIT), d / t(12.92), power).astype(d.dtype)
-
-
-def exif_orient(pixels: np.ndarray, orientation: int) -> np.ndarray:
-    """An image as stored → as displayed, by its EXIF `Orientation` (1-8; 6: rotate 90°
-    clockwise, as phones tag portrait shots). H×W×C → H×W×C or W×H×C (5-8 swap the axes)."""
-    x = np.asarray(pixels)
-    steps = {
-        1: lambda a: a,
-        2: lambda a: a[:, ::-1],  # mirror left-right
-        3: lambda a: a[::-1, ::-1],  # rotate 180°
-        4: lambda a: a[::-1],  # mirror top-bottom
-        5: lambda a: a.swapaxes(0, 1),  # transpose (mirror on the main diagonal)
-        6: lambda a: np.rot90(a, -1),  # rotate 90° clockwise
-        7: lambda a: np.rot90(a, 2).swapaxes(0, 1),  # transverse (mirror on the anti-diagonal)
-        8: lambda a: np.rot90(a, 1),  # rotate 90° anticlockwise
-    }
-    if orientation not in steps:
-        raise ValueError(f"EXIF orientation {orientation} is not one of 1-8")
-    return np.ascontiguousarray(steps[orientation](x))
-
-
-def oriented_size(width: int, height: int, orientation: int) -> tuple[int, int]:
-    """(width, height) of a stored W×H image once shown in its EXIF orientation."""
-    return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 
 
 def lanczos(x: np.ndarray, lobes: int = LANCZOS_LOBES) -> np.ndarray:

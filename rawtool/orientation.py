@@ -1,0 +1,83 @@
+"""EXIF/TIFF `Orientation` (codes 1-8): how an image as stored is turned to be shown.
+
+The eight codes are the symmetries of the rectangle (1: as stored; 6: rotate 90° clockwise, as
+phones tag portrait shots held upright; 8: 90° anticlockwise). A DNG carries the tag in IFD0 and
+a JPEG in its EXIF block; a camera's raw pixels are always stored in the sensor's orientation,
+and COLMAP reads a JPEG's pixels as stored (it ignores the tag: checked on pycolmap 4.2), so
+`rawtool poses` turns a camera JPEG by `to_raw(jpeg_tag, raw_tag)` before COLMAP sees it.
+Pure numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_STEPS = {
+    1: lambda a: a,
+    2: lambda a: a[:, ::-1],  # mirror left-right
+    3: lambda a: a[::-1, ::-1],  # rotate 180°
+    4: lambda a: a[::-1],  # mirror top-bottom
+    5: lambda a: a.swapaxes(0, 1),  # transpose (mirror on the main diagonal)
+    6: lambda a: np.rot90(a, -1),  # rotate 90° clockwise
+    7: lambda a: np.rot90(a, 2).swapaxes(0, 1),  # transverse (mirror on the anti-diagonal)
+    8: lambda a: np.rot90(a, 1),  # rotate 90° anticlockwise
+}
+# exiftool's names of the codes (its -json output without -n).
+NAMES = {
+    1: "Horizontal (normal)",
+    2: "Mirror horizontal",
+    3: "Rotate 180",
+    4: "Mirror vertical",
+    5: "Mirror horizontal and rotate 270 CW",
+    6: "Rotate 90 CW",
+    7: "Mirror horizontal and rotate 90 CW",
+    8: "Rotate 270 CW",
+}
+
+
+def exif_orient(pixels: np.ndarray, orientation: int) -> np.ndarray:
+    """An image as stored → as displayed, by its EXIF `Orientation` (1-8). H×W×C → H×W×C or
+    W×H×C (5-8 swap the axes)."""
+    if orientation not in _STEPS:
+        raise ValueError(f"EXIF orientation {orientation} is not one of 1-8")
+    return np.ascontiguousarray(_STEPS[orientation](np.asarray(pixels)))
+
+
+def oriented_size(width: int, height: int, orientation: int) -> tuple[int, int]:
+    """(width, height) of a stored W×H image once shown in its EXIF orientation."""
+    return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
+
+
+def _code_of(turn) -> int:
+    """The code whose turn equals `turn` (a function on arrays), found on a 2×3 probe."""
+    probe = np.arange(6).reshape(2, 3)
+    out = turn(probe)
+    return next(c for c, step in _STEPS.items() if step(probe).shape == out.shape and (step(probe) == out).all())
+
+
+_INVERSE = {6: 8, 8: 6}  # the other codes undo themselves
+
+
+def inverse(orientation: int) -> int:
+    """The code that undoes `orientation`."""
+    return _INVERSE.get(orientation, orientation)
+
+
+def to_raw(image_tag: int, raw_tag: int) -> int:
+    """The code that turns an image stored with EXIF tag `image_tag` into the pixel orientation
+    of a raw frame tagged `raw_tag`, when both show the same view: shown = orient(image,
+    image_tag) = orient(raw, raw_tag), so raw = orient⁻¹(orient(image, image_tag), raw_tag)."""
+    return _code_of(lambda a: _STEPS[inverse(raw_tag)](_STEPS[image_tag](a)))
+
+
+def parse(value) -> int | None:
+    """An Orientation tag's value (a code, or exiftool's name of one) as a code 1-8; None when
+    it is neither."""
+    if isinstance(value, str):
+        by_name = {name.lower(): code for code, name in NAMES.items()}
+        return by_name.get(value.strip().lower())
+    try:
+        code = int(np.asarray(value, dtype=np.float64).ravel()[0])
+    except (TypeError, ValueError, IndexError):
+        return None
+    return code if code in _STEPS else None
