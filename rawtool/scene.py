@@ -2,9 +2,11 @@
 
 Nothing else in rawtool knows a path inside a scene. A scene is one folder:
 
-    raw/*.dng  raw/*.json        inputs as users have them (exiftool -json sidecars optional)
+    raw/*.dng  raw/*.json        inputs as users have them (exiftool -json sidecars optional;
+                                 CR2, NEF, ARW, CRW, RAF, … beside or instead of DNGs)
     images/*.jpg                 camera JPEGs (optional)
-    sparse/0/  poses_bounds.npy  poses shipped with a dataset (optional)
+    sparse/0/  poses_bounds.npy  poses shipped with a dataset (optional), or transforms.json
+                                 (nerfstudio, instant-ngp: poses from another tool)
     <stage>/manifest.json        one folder per stage, with its artifacts beside the manifest
 
 A stage writes everything into hidden temp folders and swaps them in only when it has
@@ -47,7 +49,9 @@ from rawtool.errors import RawtoolError
 MANIFEST = "manifest.json"
 RESUME_KEY = ".resume_key"
 SCHEMA = 2  # 2: the stage's output record under `output`
-RAW_SUFFIXES = (".dng",)
+# Raw formats other than DNG, read through LibRaw (`rawtool.io.libraw`).
+LIBRAW_SUFFIXES = (".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
+RAW_SUFFIXES = (".dng",) + LIBRAW_SUFFIXES
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 # Artifact file names inside each stage's folder: the one place they are spelled.
@@ -77,6 +81,7 @@ ARTIFACTS = {
     "bounds": {
         "bounds": "bounds.json",
         "poses_bounds": "poses_bounds.npy",
+        "sparse": "sparse/0",  # points triangulated on shipped poses that came without any
     },
     "train": {
         "checkpoint": "checkpoint.pt",
@@ -230,8 +235,13 @@ class Scene:
     def poses_bounds(self) -> Path:
         return self.root / "poses_bounds.npy"
 
+    @property
+    def transforms_json(self) -> Path:
+        """Poses from another tool: nerfstudio / instant-ngp / Polycam `transforms.json`."""
+        return self.root / "transforms.json"
+
     def raw_files(self) -> list[Path]:
-        """The scene's DNG files, sorted by name."""
+        """The scene's raw files (DNG, or what LibRaw reads: RAW_SUFFIXES), sorted by name."""
         if not self.raw_dir.is_dir():
             return []
         return sorted(p for p in self.raw_dir.iterdir() if p.suffix.lower() in RAW_SUFFIXES)
@@ -425,6 +435,30 @@ class Scene:
         return out
 
 
+def view_key(name: str) -> str:
+    """What matches a raw frame with its camera image and its pose: the view name (a file's
+    stem), case-folded, so that `IMG_1234.DNG` and `img_1234.jpg` are one view."""
+    return name.casefold()
+
+
+def one_per_view(files: list[Path]) -> None:
+    """A one-line error when two of the files are one view (stems equal but for case)."""
+    seen: dict[str, Path] = {}
+    for f in files:
+        other = seen.setdefault(view_key(f.stem), f)
+        if other is not f:
+            raise RawtoolError(
+                f"{f}: its name differs from {other.name}'s only in case (one view); remove or rename one"
+            )
+
+
+def files_line(kinds, lead: str) -> str | None:
+    """One warning line `LEAD: N WHAT (a, b, …) and …` of the (files, what) `kinds` that have
+    files (at most 8 named each), None when none has."""
+    parts = [f"{len(f)} {what} ({', '.join(f[:8])}{', …' if len(f) > 8 else ''})" for f, what in kinds if f]
+    return f"{lead}: {' and '.join(parts)}" if parts else None
+
+
 def manifests_input(*stages: str) -> Callable[[Scene], list[Path]]:
     """A stage's inputs: the manifests of these upstream stages (those present)."""
 
@@ -447,8 +481,9 @@ def poses_inputs(scene: Scene) -> list[Path]:
     files = scene.image_files() or manifests_input("ingest")(scene)
     if scene.sparse_dir.is_dir():
         files += sorted(p for p in scene.sparse_dir.iterdir() if p.is_file())
-    if scene.poses_bounds.is_file():
-        files.append(scene.poses_bounds)
+    for shipped in (scene.poses_bounds, scene.transforms_json):
+        if shipped.is_file():
+            files.append(shipped)
     return files
 
 

@@ -99,7 +99,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, tiny_scene, problem):
         tifffile.imwrite(raw / "a.dng", np.full((8, 8), 1000, np.uint16), photometric=32803, extratags=tags)
     r = run("ingest", s)
     needle = {
-        "empty": "no .dng files",
+        "empty": "no raw files",
         "missing": "missing",
         "not_dng": "a.dng",
         "truncated": "a.dng",
@@ -162,3 +162,61 @@ def test_real_canon_550d_ingests_with_an_explicit_exposure_time(tmp_path):
     assert any("ColorMatrix1" in w for w in m["warnings"])
     bayer = np.load(scene / "ingest" / "bayer.npy", mmap_mode="r")
     assert bayer.min() < 0.01 and 0.01 < float(np.median(bayer)) < 0.9  # black 2056, white 15000
+
+
+def test_real_canon_s40_crw_files_ingest_and_tonemap_through_libraw(tmp_path):
+    """Three real Canon PowerShot S40 CRW raws (not DNG): LibRaw's pixels, levels (black 32,
+    white 1023), camera white balance and D65 colour matrix, its shutter times (1/4, 1/8 s) and
+    an exiftool sidecar's ISO where one is given; the manifest says where each value came from,
+    the normalised data match eq. 22 on LibRaw's own pixels, and the scene tonemaps to images
+    that are LibRaw's own linear rendering of the shot (same white balance, matrix, bilinear
+    demosaic) up to one exposure factor."""
+    import rawpy
+
+    src = shared_data("real-raw", "canon_s40_box")
+    scene = tmp_path / "box"
+    (scene / "raw").mkdir(parents=True)
+    for f in sorted(src.glob("*.CRW")):
+        shutil.copy(f, scene / "raw" / f.name)
+    (scene / "raw" / "CRW_0118.json").write_text(json.dumps([{"SourceFile": "CRW_0118.CRW", "ISO": 100}]))
+    r = run("ingest", scene, "-q", "--json")
+    assert r.exit_code == 0, r.output
+    m = json.loads(r.stdout)
+    assert (m["figures"]["frames"], m["figures"]["width"], m["figures"]["height"]) == (3, 2312, 1720)
+    assert m["figures"]["cfa"] == "RGGB" and m["output"]["exposure_scaling"]
+    sources = m["decisions"]["metadata_sources"]["value"]
+    assert "exposure_time: LibRaw other.shutter_speed" in sources and "pixels: LibRaw" in sources
+    assert any(s.startswith("iso: exiftool sidecar") for s in sources)
+    frames = json.loads((scene / "ingest" / "frames.json").read_text())["frames"]
+    assert [f["exposure_time"] for f in frames] == [0.25, 0.125, frames[2]["exposure_time"]]
+    meta = frames[1]["metadata"]
+    assert meta["iso"] == 100 and meta["sources"]["iso"].startswith("exiftool sidecar")
+    with rawpy.imread(str(scene / "raw" / "CRW_0117.CRW")) as raw:
+        dn = raw.raw_image_visible.astype(np.float64)
+        wb = np.asarray(raw.camera_whitebalance)
+        xyz = np.asarray(raw.rgb_xyz_matrix)[:3]
+    first = frames[0]["metadata"]
+    assert first["black_level"] == [[32, 32], [32, 32]] and first["white_level"] == 1023
+    np.testing.assert_allclose(first["as_shot_neutral"], wb[1] / wb[:3], rtol=1e-9)
+    np.testing.assert_allclose(first["color_matrix"], xyz, atol=1e-6)
+    bayer = np.load(scene / "ingest" / "bayer.npy", mmap_mode="r")
+    np.testing.assert_allclose(bayer[0], (dn - 32) / (1023 - 32), atol=1e-6)
+    t = run("tonemap", scene, "-q")
+    assert t.exit_code == 0, t.output
+    ours = read_image(scene / "tonemap" / "CRW_0117.png")
+    assert ours.shape == (1720, 2312, 3) and 0.1 < ours.mean() < 0.9
+    with rawpy.imread(str(scene / "raw" / "CRW_0117.CRW")) as raw:  # LibRaw: same balance, linear demosaic
+        theirs = raw.postprocess(
+            use_camera_wb=True,
+            no_auto_bright=True,
+            gamma=(1, 1),
+            output_bps=16,
+            demosaic_algorithm=rawpy.DemosaicAlgorithm.LINEAR,
+        ).astype(np.float64)
+    from rawtool.synth.unprocess import srgb_decode
+
+    o, t = (img[200:-200, 200:-200].reshape(-1, 3) for img in (srgb_decode(ours).astype(np.float64), theirs))
+    keep = o.max(1) < 0.99  # unclipped in ours
+    gains = [(o[keep, k] @ t[keep, k]) / (t[keep, k] @ t[keep, k]) for k in range(3)]
+    assert max(gains) / min(gains) < 1.005, gains  # one exposure apart: the same balance and matrix
+    assert min(np.corrcoef(o[keep, k], t[keep, k])[0, 1] for k in range(3)) > 0.999

@@ -61,3 +61,36 @@ def test_the_sequential_pair_list_names_images_by_id(tmp_path):
 
     with pycolmap.Database.open(database) as db:
         assert sorted(image.name for image in db.read_all_images()) == names
+
+
+def test_raw_frames_and_jpegs_match_by_stem_whatever_the_case(photos_scene, tmp_path):
+    """`VIEW_003.DNG` is the raw frame of `view_003.JPG` (a camera's upper-case names beside an
+    app's): ingest → poses → bounds pair them, and the unmatched files on either side are named
+    in one warning of `poses` and one of the views `train` reads; two files that are one view but
+    for case are one line."""
+    from rawtool.scene import Scene
+    from rawtool.stages.views import load_views
+
+    root = tmp_path / "s"
+    copy_scene(photos_scene, root)
+    for path in sorted((root / "raw").glob("*.dng")):
+        path.rename(path.with_name(path.stem.upper() + ".DNG"))
+    for path in sorted((root / "images").glob("*.jpg")):
+        path.rename(path.with_name(path.stem + ".JPG"))
+    (root / "raw" / "VIEW_009.DNG").unlink()  # a JPEG without its raw frame
+    shutil.copy(root / "raw" / "VIEW_000.DNG", root / "raw" / "EXTRA_1.DNG")  # a raw frame without a JPEG
+
+    assert run_cli("ingest", root, "-q").exit_code == 0
+    posed = run_cli("poses", root, "-q", "--json")
+    assert posed.exit_code == 0, posed.output
+    warnings = [ln for ln in posed.stderr.splitlines() if ln.startswith("rawtool: warning: not matched")]
+    assert len(warnings) == 1 and "images/view_009.JPG" in warnings[0] and "raw/EXTRA_1.DNG" in warnings[0]
+    assert run_cli("bounds", root, "-q").exit_code == 0
+    views = load_views(Scene(root))
+    assert views.names == [f"view_{i:03d}" for i in range(9)]  # named as posed, frames of the upper-case DNGs
+    assert [f["file"] for f in views.frames][:2] == ["raw/VIEW_000.DNG", "raw/VIEW_001.DNG"]
+    assert "images/view_009.JPG" in views.left_out and "raw/EXTRA_1.DNG" in views.left_out
+
+    shutil.copy(root / "raw" / "VIEW_001.DNG", root / "raw" / "view_001.dng")
+    r = run_cli("ingest", root, "-q")
+    assert r.exit_code == 2 and "only in case" in r.stderr and len(r.stderr.strip().splitlines()) == 1

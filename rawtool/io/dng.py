@@ -33,7 +33,7 @@ import tifffile
 from rawtool.errors import RawtoolError
 from rawtool.orientation import parse as parse_orientation
 from rawtool.raw.cfa import CFA_PATTERNS, cfa_name, parse_cfa
-from rawtool.scene import atomic_path
+from rawtool.scene import LIBRAW_SUFFIXES, atomic_path
 
 CFA, LINEAR_RAW = 32803, 34892
 D65 = 21
@@ -124,6 +124,7 @@ class RawMetadata:
     compression: int
     tag_source: str
     orientation: int = 1  # the DNG Orientation tag (IFD0; 1 when absent): how the stored pixels are shown
+    sources: dict = field(default_factory=dict)  # value → where from (non-DNG raws, `rawtool.io.libraw`)
     warnings: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
@@ -143,8 +144,13 @@ def read_metadata(path, sidecar=None) -> RawMetadata:
     its illuminant is D65, else the one whose illuminant is closest to D65 in mired, else the
     only one present (with a warning). Missing WhiteLevel (→ 2^bits − 1) and BlackLevel (→ 0)
     are warnings; a missing colour matrix or AsShotNeutral, WhiteLevel ≤ BlackLevel and a
-    non-Bayer CFA raise RawtoolError.
+    non-Bayer CFA raise RawtoolError. Other raw formats (`LIBRAW_SUFFIXES`: CR2, NEF, ARW, …)
+    are read by `rawtool.io.libraw`.
     """
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        from rawtool.io import libraw
+
+        return libraw.read_metadata(path, sidecar)
     path = str(path)
     with _open_tiff(path) as (tiff, log):
         tags = _file_tags(tiff, path)
@@ -152,7 +158,7 @@ def read_metadata(path, sidecar=None) -> RawMetadata:
     source = "tifffile"
     if sidecar is not None:
         layout = {name: tags[name] for name in LAYOUT_TAGS if name in tags}
-        tags = {**_sidecar_tags(sidecar), **layout}
+        tags = {**sidecar_tags(sidecar), **layout}
         source = f"exiftool sidecar {sidecar}"
     return _parse_metadata(tags, path, source, warnings)
 
@@ -165,6 +171,10 @@ def read_pixels(path, meta: RawMetadata) -> np.ndarray:
     TIFF, is truncated or corrupt, uses a compression LibRaw cannot decode, lacks pixel data,
     or whose pixels are all 0.
     """
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        from rawtool.io import libraw
+
+        return libraw.read_pixels(path, meta)
     path = str(path)
     with _open_tiff(path) as (tiff, _):
         raw = _raw_ifd(tiff.pages.first, path)
@@ -339,7 +349,7 @@ def _numbers(value, rational=False) -> np.ndarray:
     return numbers
 
 
-def _sidecar_tags(sidecar) -> dict:
+def sidecar_tags(sidecar) -> dict:
     """The metadata tags of an `exiftool -json` (or `-json -n`, or `-G`) file, by TIFF name."""
     try:
         records = json.loads(Path(sidecar).read_text())
@@ -431,11 +441,14 @@ def read_layout(path, sidecar=None) -> tuple[int, int, int]:
     """(width, height, Orientation) of a raw file's visible area, from its header (the
     orientation from `sidecar` when it has one): what `rawtool poses` needs to turn camera JPEGs
     into the raw frames' pixel orientation, without the rest of the metadata."""
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        meta = read_metadata(path, sidecar)
+        return meta.width, meta.height, meta.orientation
     path = str(path)
     with _open_tiff(path) as (tiff, _):
         tags = _file_tags(tiff, path)
     if sidecar is not None:
-        tags |= {k: v for k, v in _sidecar_tags(sidecar).items() if k == "Orientation"}
+        tags |= {k: v for k, v in sidecar_tags(sidecar).items() if k == "Orientation"}
     linear = bool(tags["PhotometricInterpretation"][0] == LINEAR_RAW)
     top, left, bottom, right, _ = _visible_area(tags, path, linear)
     return right - left, bottom - top, _orientation(tags, path, [])

@@ -29,7 +29,7 @@ from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
 from rawtool.raw.levels import normalise, saturated
 from rawtool.raw.noise import combine_estimates, estimate_noise
-from rawtool.scene import Scene, StageWriter, raw_inputs, write_json_atomic
+from rawtool.scene import Scene, StageWriter, one_per_view, raw_inputs, write_json_atomic
 
 SHUTTER_TOLERANCE = 0.01  # shutter times within 1 % are one speed
 NOISE_TAG, NOISE_ESTIMATED, NOISE_NONE = "NoiseProfile tag", "estimated from the data", "none"
@@ -137,14 +137,19 @@ class IngestOutput(Record):
 
 
 def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) -> dict:
-    """Read SCENE/raw/*.dng into normalised Bayer data + metadata; returns the manifest."""
+    """Read SCENE/raw/* (DNG, or CR2, NEF, ARW, CRW, RAF, … through LibRaw) into normalised Bayer
+    data + metadata; returns the manifest."""
     opts = opts or IngestOptions()
     bin2x2, exposure_time = opts.bin2x2, opts.exposure_time
     files = scene.raw_files()
     if not scene.raw_dir.is_dir():
-        raise RawtoolError(f"{scene.raw_dir}: missing; put the DNG files there (or run `rawtool synth {scene.root}`)")
+        raise RawtoolError(
+            f"{scene.raw_dir}: missing; put the raw files there (DNG, CR2, NEF, ARW, …), "
+            f"or run `rawtool synth {scene.root}`"
+        )
     if not files:
-        raise RawtoolError(f"{scene.raw_dir}: no .dng files; put the DNG files there")
+        raise RawtoolError(f"{scene.raw_dir}: no raw files (.dng, .cr2, .nef, .arw, .crw, .raf, …); put them there")
+    one_per_view(files)
     metas = [read_metadata(f, scene.sidecar(f)) for f in files]
     _check_consistent(metas)
     times = []
@@ -234,6 +239,12 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         wr.decide("binning", bin2x2, "2×2 Bayer-block binning (--bin)" if bin2x2 else "full resolution")
         sources = sorted({m.color_matrix_source for m in metas})
         wr.decide("color_matrix", sources, "the D65 colour matrix of each frame (eq. 20)")
+        wr.decide(
+            "metadata_sources",
+            sorted({f"{key}: {where}" for m in metas for key, where in (m.sources or {"tags": m.tag_source}).items()}),
+            "where the frames' values came from (DNG tags by tifffile or an exiftool sidecar; other raw formats: "
+            "LibRaw's decoder and tables, EXIF values from a sidecar where one is given)",
+        )
         wr.figures.update(
             {
                 "frames": len(files),

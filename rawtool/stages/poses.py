@@ -41,7 +41,7 @@ from rawtool.io import colmap
 from rawtool.io.images import write_jpeg
 from rawtool.progress import progress as progress_bar
 from rawtool.raw.tonemap import linear_rgb, tonemap
-from rawtool.scene import Scene, StageWriter, poses_inputs, write_json_atomic
+from rawtool.scene import Scene, StageWriter, files_line, one_per_view, poses_inputs, view_key, write_json_atomic
 from rawtool.stages.ingest import IngestOutput
 
 MIN_IMAGES = 3
@@ -120,7 +120,7 @@ class PosesOutput(Record):
     """What `poses` hands on; `cameras(scene)` reads the registered views' cameras."""
 
     stage: ClassVar[str] = "poses"
-    source: str  # "colmap" | "sparse/0" | "poses_bounds.npy"
+    source: str  # "colmap" | "sparse/0" | "transforms.json" | "poses_bounds.npy"
     registered: list
     unregistered: list
 
@@ -190,11 +190,11 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
     from rawtool.io.dng import read_layout
     from rawtool.io.images import image_header
 
-    raws = {p.stem.lower(): p for p in scene.raw_files()}
+    raws = {view_key(p.stem): p for p in scene.raw_files()}
     turns, sizes = {}, {}
     for f in files:
         width, height, tag = image_header(f)
-        raw = raws.get(f.stem.lower())
+        raw = raws.get(view_key(f.stem))
         if raw is None:
             turns[f.name] = {"turn": 1, "tag": tag, "raw_tag": None}
             sizes[f] = (width, height)
@@ -218,6 +218,23 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
                 f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
             )
     return turns
+
+
+def unmatched_warning(scene: Scene, files: list[Path]) -> str | None:
+    """The one warning line naming the camera images without a raw frame and the raw frames
+    without a camera image (matched by stem, case aside), None when all match or the scene has
+    no raw frames."""
+    raws = scene.raw_files()
+    if not raws or not files:
+        return None
+    image_keys, raw_keys = {view_key(f.stem) for f in files}, {view_key(r.stem) for r in raws}
+    return files_line(
+        (
+            ([scene.rel(f) for f in files if view_key(f.stem) not in raw_keys], "camera image(s) without a raw frame"),
+            ([scene.rel(r) for r in raws if view_key(r.stem) not in image_keys], "raw frame(s) without a camera image"),
+        ),
+        "not matched by name (case aside), so left out of training",
+    )
 
 
 def orientation_reason(turns: dict[str, dict]) -> str:
@@ -358,8 +375,51 @@ def _final_rel(scene: Scene, w: StageWriter, path: Path) -> str:
 # -- shipped poses ------------------------------------------------------------------------------------
 
 
+def _transforms_cameras(scene: Scene, w: StageWriter, images: dict[str, Path]):
+    """(cameras, files by view, cameras.json extras) of the scene's `transforms.json`: its views
+    matched to the camera images (else the raw frames) by stem, case aside, named as the images,
+    the intrinsics scaled to the images' size."""
+    path = scene.transforms_json
+    shipped, file_paths = colmap.read_transforms_json(path)
+    pool = images or {p.stem: p for p in scene.raw_files()}
+    by_key = {view_key(n): n for n in pool}
+    names = [by_key.get(view_key(n), n) for n in shipped.names]
+    cameras = shipped.renamed(names)
+    missing = [f for n, f in zip(names, file_paths) if n not in pool]
+    if len(missing) == len(names):
+        where = scene.images_dir if images else scene.raw_dir
+        raise RawtoolError(f"{path}: none of its {len(names)} frames ({file_paths[0]}, …) names a file in {where}")
+    if images:
+        width, height = _check_images([images[n] for n in names if n in images])
+        if abs(height / shipped.height - width / shipped.width) > 0.01:
+            raise RawtoolError(
+                f"{path}: w×h {shipped.width}×{shipped.height} has another aspect ratio than the images "
+                f"({width}×{height})"
+            )
+        cameras = cameras.scaled(width, height)
+    w.decide("colmap", "skipped", f"the scene ships {path.name} (another tool's poses); pass --force to run COLMAP")
+    scale = cameras.width / shipped.width
+    w.decide(
+        "intrinsics",
+        cameras.model,
+        f"from {path.name}: fx {shipped.fx:.6g}, fy {shipped.fy:.6g}, cx {shipped.cx:.6g}, cy {shipped.cy:.6g} px "
+        f"at {shipped.width}×{shipped.height}"
+        + (f", scaled ×{scale:.4g} to the {cameras.width}×{cameras.height} images" if scale != 1 else "")
+        + f"; distortion k1, k2, p1, p2 = {', '.join(f'{v:.4g}' for v in cameras.distortion)}",
+    )
+    w.decide(
+        "sparse_model",
+        "left out",
+        "the file ships no 3D points: `bounds` triangulates matched features on these poses (or takes --near/--far)",
+    )
+    if missing:
+        w.warn(f"{path}: {len(missing)} frame(s) name no file of the scene ({', '.join(missing[:8])}); left out")
+    return cameras, pool, {"shipped_files": dict(zip(names, file_paths))}
+
+
 def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
-    """Poses from the scene's own `sparse/0` (or `poses_bounds.npy`): no COLMAP run."""
+    """Poses from the scene's own `sparse/0`, `transforms.json` or `poses_bounds.npy` (in that
+    order of preference): no COLMAP run."""
     images = {p.stem: p for p in scene.image_files()}
     with StageWriter(scene, "poses", cfg.config()) as w:
         w.record_inputs(poses_inputs(scene))
@@ -379,6 +439,9 @@ def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
                 "points3D": int(rec.num_points3D()),
                 "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
             }
+        elif scene.transforms_json.is_file():
+            cameras, files, extra = _transforms_cameras(scene, w, images)
+            source, model = "transforms.json", None
         else:
             llff, near_far = colmap.read_poses_bounds(scene.poses_bounds)
             names = sorted(images) or [p.stem for p in scene.raw_files()]
@@ -398,7 +461,7 @@ def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
                     )
                 cameras = cameras.scaled(width, height)
             scale = cameras.width / llff.width
-            files = images or {n: scene.raw_dir / f"{n}.dng" for n in names}
+            files = images or {p.stem: p for p in scene.raw_files()}
             source, model = "poses_bounds.npy", None
             extra["shipped_bounds"] = {n: [float(a), float(b)] for n, (a, b) in zip(names, near_far)}
             w.decide("colmap", "skipped", "the scene ships LLFF poses_bounds.npy; pass --force to run COLMAP anyway")
@@ -412,6 +475,9 @@ def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
             )
             w.decide("sparse_model", "left out", "the scene ships no 3D points; `bounds` uses the shipped near/far")
         unregistered = _write_cameras(w, scene, cameras, files, source, model, extra)
+        unmatched = unmatched_warning(scene, list(images.values()))
+        if unmatched:
+            w.warn(unmatched)
         if unregistered:
             w.warn(
                 f"{len(unregistered)} image(s) not in the shipped poses ({', '.join(unregistered)}); "
@@ -455,11 +521,12 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
     cfg = cfg or PosesOptions()
     if not scene.root.is_dir():
         raise RawtoolError(f"{scene.root}: no such scene folder")
-    shipped = scene.sparse_dir.is_dir() or scene.poses_bounds.is_file()
+    shipped = scene.sparse_dir.is_dir() or scene.poses_bounds.is_file() or scene.transforms_json.is_file()
     if shipped and not cfg.force:
         return _run_shipped(scene, cfg)
 
     files = scene.image_files()
+    one_per_view(files)
     use_previews = not files
     if use_previews:
         if not scene.raw_files():
@@ -493,6 +560,9 @@ def run(scene: Scene, cfg: PosesOptions | None = None, progress: bool = True) ->
             )
         else:
             w.decide("images", "images", f"{len(files)} camera images in {scene.rel(scene.images_dir)}/")
+            unmatched = unmatched_warning(scene, files)
+            if unmatched:
+                w.warn(unmatched)
             files = _turned_images(w, files, turns)
             width, height = _check_images(files)
             w.decide(

@@ -78,7 +78,9 @@ def linear_from_file(path: Path) -> tuple[np.ndarray, str]:
     meta = read_metadata(path, sidecar if sidecar.is_file() else None)
     dn = read_pixels(path, meta)
     matrix = raw_to_rgb_matrix(meta.color_matrix, meta.as_shot_neutral)
-    return linear_rgb_array(dn, meta.cfa_pattern, matrix, (meta.black_level, meta.white_level)), f"DNG ({meta.camera})"
+    return linear_rgb_array(
+        dn, meta.cfa_pattern, matrix, (meta.black_level, meta.white_level)
+    ), f"{path.suffix[1:].upper()} ({meta.camera})"
 
 
 def render_outputs(rgb: np.ndarray, opts: TonemapOptions, png: Path, exr: Path | None) -> float:

@@ -2,10 +2,11 @@
 noisy frames, ground truth and the display exposure. Shared by `train`, `render`, `eval` and
 `defocus` (not a stage itself: it reads upstream artifacts only through `Scene`).
 
-Conventions: views are those of `poses/cameras.json` that match an ingested frame, in that
-order; `cameras` are `nerf.rays.Cameras` at the ingested frames' size; indices below index
-that list. Noisy frames are the ingested, normalised Bayer mosaics (H×W, or H×W×3 for linear
-DNGs) at their own exposure; `ratio` is t_i / t_max (1 for the longest shutter).
+Conventions: views are those of `poses/cameras.json` that match an ingested frame (by name,
+case-folded: `scene.view_key`), in that order, named as posed; `cameras` are
+`nerf.rays.Cameras` at the ingested frames' size; indices below index that list. Noisy frames
+are the ingested, normalised Bayer mosaics (H×W, or H×W×3 for linear DNGs) at their own
+exposure; `ratio` is t_i / t_max (1 for the longest shutter).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from nerf.rays import Cameras
 from rawtool.errors import RawtoolError
 from rawtool.io.images import read_exr
 from rawtool.raw.align import truth_white
-from rawtool.scene import Scene
+from rawtool.scene import Scene, files_line, view_key
 from rawtool.stages.bounds import BoundsOutput
 from rawtool.stages.ingest import IngestOutput
 from rawtool.stages.poses import PosesOutput
@@ -97,8 +98,7 @@ def left_out_message(images: list[str], frames: list[str]) -> str | None:
     """The warning line of the posed images without a raw frame and the raw frames without a
     posed image (files, as the scene names them), None when there are none."""
     kinds = ((images, "posed image(s) without a raw frame"), (frames, "raw frame(s) without a posed image"))
-    parts = [f"{len(f)} {what} ({', '.join(f[:8])}{', …' if len(f) > 8 else ''})" for f, what in kinds if f]
-    return f"left out of training: {' and '.join(parts)}" if parts else None
+    return files_line(kinds, "left out of training")
 
 
 def load_views(scene: Scene) -> PosedViews:
@@ -109,18 +109,19 @@ def load_views(scene: Scene) -> PosedViews:
     scene.require("bounds")
     path = scene.artifact("poses", "cameras")
     limits = BoundsOutput.read(scene)
-    by_name = {f["name"]: f for f in frames}
-    names = [n for n in posed.names if n in by_name]
+    by_key = {view_key(f["name"]): f for f in frames}  # IMG_1234.DNG is the view of img_1234.jpg
+    names = [n for n in posed.names if view_key(n) in by_key]
     files = {v["name"]: v.get("file", v["name"]) for v in json.loads(path.read_text())["views"]}
+    posed_keys = {view_key(n) for n in posed.names}
     left_out = left_out_message(
-        [files.get(n, n) for n in posed.names if n not in by_name],
-        [f["file"] for f in frames if f["name"] not in set(posed.names)],
+        [files.get(n, n) for n in posed.names if view_key(n) not in by_key],
+        [f["file"] for f in frames if view_key(f["name"]) not in posed_keys],
     )
     if len(names) < 2:
         raise RawtoolError(
             f"{path}: fewer than 2 posed views match the ingested frames; rerun `rawtool poses {scene.root}`"
         )
-    records = [by_name[n] for n in names]
+    records = [by_key[view_key(n)] for n in names]
     h, w = bayer.shape[1:3]
     linear = bayer.ndim == 4
     # Intrinsics are in pixels of the images COLMAP read; the raw frames may be larger or binned.
