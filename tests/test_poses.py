@@ -458,3 +458,60 @@ def test_a_jpeg_turned_without_a_tag_is_one_line(photos_scene, tmp_path):
     r = run_cli("poses", scene.root)
     assert_one_line_error(r, "view_002.jpg: 120×160 once turned into its raw frame's orientation")
     assert_nothing_written(scene.root)
+
+
+# -- poses from another tool: transforms.json ---------------------------------------------------------
+
+
+def test_transforms_json_round_trip_and_bounds_by_triangulation(photos_scene, tmp_path):
+    """poses' own transforms.json export, shipped in a scene, is read instead of running COLMAP:
+    the same cameras within 1e-6 (intrinsics, distortion, camera-to-world). It ships no 3D
+    points, so bounds triangulates matched features on those poses (COLMAP's point
+    triangulator, poses fixed) and finds per-image bounds close to those of the COLMAP model;
+    with --near/--far it needs no points."""
+    from conftest import copy_scene
+
+    ran = copy_scene(photos_scene, tmp_path / "ran")
+    stage.run(ran, stage.PosesOptions(), progress=False)
+    first = bounds.run(ran)
+    shipped = copy_scene(photos_scene, tmp_path / "shipped")
+    shutil.copy(ran.artifact("poses", "transforms"), shipped.root / "transforms.json")
+    m = stage.run(shipped, stage.PosesOptions(), progress=False)
+    assert m["output"]["source"] == "transforms.json" and m["decisions"]["colmap"]["value"] == "skipped"
+    a, b = stage.PosesOutput.cameras(ran), stage.PosesOutput.cameras(shipped)
+    assert a.names == b.names and (a.width, a.height) == (b.width, b.height)
+    np.testing.assert_allclose(b.intrinsics + b.distortion, a.intrinsics + a.distortion, atol=1e-6)
+    np.testing.assert_allclose(b.c2w, a.c2w, atol=1e-6)
+    second = bounds.run(shipped)
+    assert second["decisions"]["source"]["value"] == "sparse/0" and (shipped.stage_dir("bounds") / "sparse/0").is_dir()
+    assert second["decisions"]["triangulation"]["value"]["points3D"] > 100
+    views = lambda s: {v["name"]: v for v in json.loads(s.artifact("bounds", "bounds").read_text())["views"]}  # noqa: E731
+    va, vb = views(ran), views(shipped)
+    for n in va:
+        assert abs(vb[n]["near"] / va[n]["near"] - 1) < 0.05 and abs(vb[n]["far"] / va[n]["far"] - 1) < 0.05, n
+    assert abs(second["output"]["near"] / first["output"]["near"] - 1) < 0.05
+    given = bounds.run(shipped, bounds.BoundsOptions(near=1.5, far=9.0))
+    assert given["decisions"]["source"]["value"] == "--near/--far" and given["output"]["near"] == 1.5
+
+
+def test_instant_ngp_transforms_json_reads_its_angle_and_3x4_matrices(tmp_path):
+    """instant-ngp's variant: camera_angle_x instead of fl_x, no camera_model (pinhole), 3×4
+    matrices, file paths without an extension; bad ones are one line naming the file."""
+    c2w = np.eye(4)[:3]
+    obj = {"camera_angle_x": 2 * np.arctan(32 / 40), "w": 64, "h": 48, "frames": []}
+    obj["frames"] = [
+        {"file_path": f"./images/v{i}", "transform_matrix": (c2w + [[0, 0, 0, i]] * 3).tolist()} for i in range(3)
+    ]
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    cams, files = colmap.read_transforms_json(tmp_path / "transforms.json")
+    assert cams.model == "PINHOLE" and cams.names == ("v0", "v1", "v2") and files[0] == "./images/v0"
+    np.testing.assert_allclose(cams.intrinsics, (40, 40, 32, 24))
+    np.testing.assert_allclose(cams.c2w[1, :3, :3], np.diag([1, -1, -1]))  # OpenGL axes → OpenCV
+    obj["frames"][1]["fl_x"] = 41.0
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    with pytest.raises(Exception, match="frame 1 has other intrinsics"):
+        colmap.read_transforms_json(tmp_path / "transforms.json")
+    obj["camera_model"] = "OPENCV_FISHEYE"
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    with pytest.raises(Exception, match="OPENCV_FISHEYE"):
+        colmap.read_transforms_json(tmp_path / "transforms.json")

@@ -379,3 +379,113 @@ def write_transforms_json(path: Path, cameras: Cameras, file_paths: list[str], e
     }
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+TRANSFORMS_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE")  # camera_model values read (none: pinhole)
+_INTRINSICS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "k4", "p1", "p2")
+
+
+def read_transforms_json(path: Path) -> tuple[Cameras, list[str]]:
+    """(cameras, file paths as written) of a nerfstudio / instant-ngp `transforms.json`: one
+    shared camera from the top-level intrinsics, each overridden by a frame's own (they must
+    agree: one camera); `fl_x` or, failing it, instant-ngp's `camera_angle_x` (fl_x =
+    w / (2 tan(angle / 2))), `fl_y` (else `camera_angle_y`, else fl_x), `cx, cy` (default the
+    centre), `w, h`, OpenCV's `k1, k2, p1, p2`; an OPENCV camera (or any distortion) becomes an
+    OPENCV camera, else PINHOLE. Per frame `transform_matrix` (camera-to-world in OpenGL axes,
+    3×4 or 4×4) → OpenCV axes, and `file_path` (relative to the file's folder); views are named
+    by the file stems. One-line errors for everything else."""
+    path = Path(path)
+    fix = "write it as nerfstudio does (ns-process-data) or remove it to run COLMAP"
+    try:
+        obj = json.loads(path.read_text())
+        frames = obj["frames"]
+        if not isinstance(frames, list) or not frames:
+            raise ValueError("no frames")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RawtoolError(f"{path}: unreadable transforms.json ({type(e).__name__}: {e}); {fix}") from None
+    terms, c2w, files = None, [], []
+    for i, frame in enumerate(frames):
+        try:
+            mine = _transform_intrinsics({**obj, **frame}, path)
+            m = np.asarray(frame["transform_matrix"], dtype=np.float64)
+            if m.shape not in ((4, 4), (3, 4)) or not np.isfinite(m).all():
+                raise ValueError(f"transform_matrix of shape {m.shape}")
+            files.append(str(frame["file_path"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise RawtoolError(f"{path}: frame {i}: {type(e).__name__}: {e}; {fix}") from None
+        if terms is None:
+            terms = mine
+        elif any(abs(mine[k] - terms[k]) > 1e-9 * max(1.0, abs(terms[k])) for k in terms if k != "model"):
+            raise RawtoolError(f"{path}: frame {i} has other intrinsics than frame 0; rawtool needs one shared camera")
+        c2w.append(c2w_to_opengl(np.vstack([m[:3], [0, 0, 0, 1]])))  # OpenGL ↔ OpenCV: the same flip
+    names = [Path(f).stem for f in files]
+    if len(set(names)) != len(names):
+        raise RawtoolError(f"{path}: two frames name one image; one pose per image")
+    model = terms.pop("model")
+    width, height = int(terms.pop("w")), int(terms.pop("h"))
+    return Cameras.from_terms(model, width, height, terms, np.stack(c2w), names), files
+
+
+def _transform_intrinsics(d: dict, path: Path) -> dict:
+    """The camera terms of one frame of a transforms.json (see `read_transforms_json`)."""
+    kind = d.get("camera_model", "PINHOLE")
+    if kind not in TRANSFORMS_MODELS:
+        raise ValueError(f"camera_model {kind!r} is not supported (only {', '.join(TRANSFORMS_MODELS)})")
+    w, h = float(d["w"]), float(d["h"])
+    fx = float(d["fl_x"]) if "fl_x" in d else w / (2 * np.tan(float(d["camera_angle_x"]) / 2))
+    fy = (
+        float(d["fl_y"])
+        if "fl_y" in d
+        else (h / (2 * np.tan(float(d["camera_angle_y"]) / 2)) if "camera_angle_y" in d else fx)
+    )
+    distortion = {k: float(d.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")}
+    if float(d.get("k3", 0.0)) or float(d.get("k4", 0.0)):
+        raise ValueError("k3/k4 distortion is not supported (OpenCV's k1, k2, p1, p2 only)")
+    model = "OPENCV" if kind == "OPENCV" or any(distortion.values()) else "PINHOLE"
+    terms = {
+        "model": model,
+        "w": w,
+        "h": h,
+        "fx": fx,
+        "fy": fy,
+        "cx": float(d.get("cx", w / 2)),
+        "cy": float(d.get("cy", h / 2)),
+    }
+    return terms | (distortion if model == "OPENCV" else {})
+
+
+def triangulate(cameras: Cameras, image_dir: Path, names: list[str], work: Path, max_image_size: int, seed: int = 0):
+    """3D points seen from known cameras: SIFT features of the images `names` (file names in
+    `image_dir`, in the cameras' order), every pair matched and verified, then COLMAP's point
+    triangulator with these poses and intrinsics held fixed (no bundle adjustment of them).
+    Returns the model (cameras as given, the points it triangulated)."""
+    import pycolmap
+
+    database = Path(work) / "triangulation.db"
+    extract_features(database, image_dir, names, cameras.model, max_image_size, {})
+    if not match_features(database, names, "exhaustive", seed, work):
+        raise RawtoolError(f"{image_dir}: no two of the {len(names)} images share features; pass --near and --far")
+    by_name = dict(zip(names, cameras.c2w))
+    with pycolmap.Database.open(database) as db:
+        images = db.read_all_images()
+        camera_id = db.read_all_cameras()[0].camera_id
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(
+        pycolmap.Camera(
+            model=cameras.model,
+            width=cameras.width,
+            height=cameras.height,
+            params=list(cameras.params),
+            camera_id=camera_id,
+        )
+    )
+    for image in images:
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=image.name, camera_id=camera_id, image_id=image.image_id),
+            pycolmap.Rigid3d(np.linalg.inv(by_name[image.name])[:3]),
+        )
+    out = Path(work) / "triangulated"
+    out.mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(int(seed))
+    with quiet_colmap():
+        return pycolmap.triangulate_points(rec, database, image_dir, out)

@@ -21,6 +21,7 @@ LLFF `poses_bounds.npy`.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -32,7 +33,7 @@ from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.geometry import camera_depths, depth_bounds, detect_layout, normalisation
 from rawtool.io import colmap
-from rawtool.scene import Scene, StageWriter, manifests_input, write_json_atomic
+from rawtool.scene import ARTIFACTS, IMAGE_SUFFIXES, Scene, StageWriter, manifests_input, write_json_atomic
 
 DEFAULT_PERCENTILES = (0.1, 99.9)
 TIGHT_PERCENTILES = (1.0, 99.0)
@@ -40,6 +41,7 @@ NEAR_MARGIN = 0.9  # NeRF's LLFF loader: near = 0.9 · min(near_i)
 FAR_MARGIN = 1.1  # far = 1.1 · max(far_i): rays stop at far
 MIN_POINTS = 20  # fewer filtered points than this in an image: use all of its points
 MIN_TAIL = 3  # points at or beyond each bound (see geometry.depth_bounds)
+TRIANGULATION_SIZE = 1600  # longest side for SIFT when triangulating shipped poses (as `poses`' default)
 
 
 @dataclass
@@ -170,14 +172,19 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
     with StageWriter(scene, "bounds", cfg.config()) as w:
         w.record_inputs(STAGE.inputs(scene))
         per_view = {}
+        rec, feature_scale = None, cams.get("feature_scale", 1.0)
         if cams["model"] is not None:
-            model_path = scene.root / cams["model"]
-            observed = colmap.observed_points(colmap.read_model(model_path))
+            rec = colmap.read_model(scene.root / cams["model"])
+        elif not cams.get("shipped_bounds") and (cfg.near is None or cfg.far is None):
+            rec, feature_scale = _triangulated(scene, w, cameras, cams)
+        if rec is not None:
+            source = cams["model"] or ARTIFACTS["bounds"]["sparse"]
+            observed = colmap.observed_points(rec)
             by_stem = {Path(n).stem: o for n, o in observed.items()}
-            max_error_px = cfg.max_error / cams.get("feature_scale", 1.0)
+            max_error_px = cfg.max_error / feature_scale
             for name, m in zip(names, c2w):
                 per_view[name] = image_bounds(m, by_stem[name], low, high, max_error_px, cfg.min_track_length)
-            w.decide("source", cams["model"], f"z-depths of the 3D points each image observes in {cams['model']}")
+            w.decide("source", source, f"z-depths of the 3D points each image observes in {source}")
             w.decide("percentiles", [low, high], percentiles_reason(low, high, cfg))
             unfiltered = [n for n, b in per_view.items() if not b["filtered"]]
             w.decide(
@@ -193,14 +200,16 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
                 near, far = cams["shipped_bounds"][name]
                 per_view[name] = {"points": None, "points_kept": None, "near": near, "far": far, "filtered": False}
             w.decide("source", "poses_bounds.npy", "the scene ships no 3D points: per image near/far as shipped")
-        else:
-            raise RawtoolError(
-                f"{scene.artifact('poses', 'cameras')}: no model and no shipped bounds; rerun `rawtool poses --force`"
-            )
+        else:  # shipped poses without points, and --near/--far given: nothing to triangulate
+            for name in names:
+                per_view[name] = {"points": None, "points_kept": None, "near": cfg.near, "far": cfg.far}
+                per_view[name]["filtered"] = False
+            margin = far_margin = 1.0
+            w.decide("source", "--near/--far", f"the scene's poses ({cams['source']}) come without 3D points")
 
         valid = [b for b in per_view.values() if b["near"] is not None]
         if not valid:
-            raise RawtoolError(f"{scene.root / cams['model']}: no image observes any 3D point; rerun `rawtool poses`")
+            raise RawtoolError(f"{scene.root / source}: no image observes any 3D point; rerun `rawtool poses`")
         near = margin * min(b["near"] for b in valid)
         far = far_margin * max(b["far"] for b in valid)
         w.decide("scene_bounds", [near, far], scene_bounds_reason(margin, far_margin, cfg.tighten))
@@ -241,6 +250,36 @@ def run(scene: Scene, cfg: BoundsOptions | None = None) -> dict:
         )
         _write_llff(w, cams, cameras, per_view, near, far, cfg)
         return w.commit(BoundsOutput(near, far, layout))
+
+
+def _triangulated(scene: Scene, w: StageWriter, cameras: Cameras, cams: dict):
+    """(model, feature scale) of 3D points triangulated on the shipped poses (`colmap.triangulate`:
+    SIFT on the camera images at up to TRIANGULATION_SIZE px, every pair matched), written to
+    bounds/sparse/0; a one-line error where the views have no camera images."""
+    files = [scene.root / v["file"] for v in cams["views"]]
+    folders = {f.parent for f in files}
+    if len(folders) != 1 or any(f.suffix.lower() not in IMAGE_SUFFIXES for f in files):
+        raise RawtoolError(
+            f"{scene.artifact('poses', 'cameras')}: poses from {cams['source']} without 3D points, and no camera "
+            "images (in one folder) to triangulate them from; pass --near and --far"
+        )
+    work = w.dir() / ".work"
+    work.mkdir()
+    rec = colmap.triangulate(cameras, folders.pop(), [f.name for f in files], work, TRIANGULATION_SIZE)
+    colmap.write_model(rec, w.path("sparse"))
+    shutil.rmtree(work)
+    scale = min(1.0, TRIANGULATION_SIZE / max(cameras.width, cameras.height))
+    w.decide(
+        "triangulation",
+        {
+            "points3D": int(rec.num_points3D()),
+            "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        },
+        f"the poses ({cams['source']}) come without 3D points: SIFT at ≤ {TRIANGULATION_SIZE} px, every image pair "
+        "matched and verified, points triangulated by COLMAP with the poses and intrinsics fixed "
+        f"(in {ARTIFACTS['bounds']['sparse']})",
+    )
+    return rec, scale
 
 
 def _write_llff(w: StageWriter, cams: dict, cameras: Cameras, per_view, near, far, cfg) -> None:
