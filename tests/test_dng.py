@@ -467,3 +467,14 @@ def test_orientation_from_the_tag_or_an_exiftool_sidecar(tmp_path, sidecar_value
     sidecar.write_text(json.dumps([SIDECAR | SIDECAR_STYLES["exiftool -json"] | {"Orientation": "Sideways"}]))
     meta = read_metadata(path, sidecar)
     assert meta.orientation == 1 and any("Orientation 'Sideways'" in w for w in meta.warnings)
+
+
+def test_a_sidecar_with_shutter_speed_alone_gives_the_exposure_time(tmp_path):
+    """The official code reads only exiftool's ShutterSpeed ("1/30"): a sidecar that has it and
+    no ExposureTime still gives the exposure time."""
+    path = tmp_path / "a.dng"
+    _write(path)
+    record = SIDECAR | SIDECAR_STYLES["exiftool -json"]
+    record = {k: v for k, v in record.items() if k != "ExposureTime"} | {"ShutterSpeed": "1/30"}
+    (tmp_path / "a.json").write_text(json.dumps([record]))
+    assert read_metadata(path, tmp_path / "a.json").exposure_time == pytest.approx(1 / 30)

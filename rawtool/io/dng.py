@@ -362,12 +362,16 @@ def sidecar_tags(sidecar) -> dict:
             f"{sidecar}: not an exiftool -json sidecar (a JSON list holding one "
             "object): write it with `exiftool -json RAW > SIDECAR`"
         )
-    tags = {}
+    tags, shutter = {}, None
     for key, value in records[0].items():
         name = key.rpartition(":")[2]  # drop a `-G` group prefix such as "EXIF:"
         name = EXIFTOOL_NAMES.get(name, name)
         if name in METADATA_TAGS:
             tags[name] = str(value) if name in TEXT_TAGS else _exiftool_value(value)
+        elif name == "ShutterSpeed":  # exiftool's composite of ExposureTime, all the official code reads
+            shutter = _exiftool_value(value)
+    if "ExposureTime" not in tags and shutter is not None:
+        tags["ExposureTime"] = shutter
     return tags
 
 
