@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from rawtool.raw.cfa import (
     CFA_PATTERNS,
     bayer_mask,
-    bin_bayer_2x2,
+    bin_bayer,
     cfa_name,
     demosaic_bilinear,
     demosaic_bilinear_array,
@@ -135,17 +135,17 @@ def test_pattern_names_round_trip_and_mask_is_one_hot():
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.integers(1, 6), st.integers(1, 6), st.sampled_from(sorted(CFA_PATTERNS)))
-def test_binning_averages_same_colour_pixels(hb, wb, name):
+@given(st.integers(1, 6), st.integers(1, 6), st.integers(1, 4))
+def test_binning_averages_same_colour_pixels(hb, wb, f):
     rng = np.random.default_rng(hb * 7 + wb)
-    x = rng.random((4 * hb, 4 * wb)).astype(np.float32)
+    x = rng.random((2 * f * hb + 1, 2 * f * wb + 2 * f - 1)).astype(np.float32)  # less than a block: dropped
     sat = rng.random(x.shape) > 0.9
-    binned, bsat = bin_bayer_2x2(x, sat)
+    binned, bsat = bin_bayer(x, f, sat)
     assert binned.shape == (2 * hb, 2 * wb)
     for y in range(2 * hb):
         for i in range(2 * wb):
             by, bx, py, px = y // 2, i // 2, y % 2, i % 2
-            ys = [4 * by + py, 4 * by + py + 2]
-            xs = [4 * bx + px, 4 * bx + px + 2]
+            ys = [2 * f * by + py + 2 * k for k in range(f)]
+            xs = [2 * f * bx + px + 2 * k for k in range(f)]
             assert binned[y, i] == pytest.approx(np.mean([x[a, b] for a in ys for b in xs]), rel=1e-6)
             assert bsat[y, i] == any(sat[a, b] for a in ys for b in xs)

@@ -237,3 +237,40 @@ def test_train_sizes_the_field_from_the_estimate_as_from_the_tag(tmp_path):
     reason = train.field_reason(estimated.snr, 12.0, {}, estimated.noise_model)
     assert "noise: estimated from the data" in reason and "coarser" in reason
     assert train.field_reason(None, 12.0, {}).startswith("no NoiseProfile tag and no noise estimated")
+
+
+def test_binned_noise_variance_is_the_model_over_f_squared(tmp_path):
+    """`ingest --downscale 3`: the binned frames' noise (noisy minus the same binning of the clean
+    truth, E[raw] = mosaic(gt)) has the variance (shot·x + read) / 9 the record hands on, x the
+    binned clean signal, per signal level; and later stages get intrinsics scaled by 1/3."""
+    from rawtool.io.images import read_exr
+    from rawtool.raw.cfa import bin_bayer, mosaic
+    from rawtool.stages import bounds, poses
+    from rawtool.stages.views import load_views
+
+    scene = make_scene(tmp_path / "s", views=3, width=192, height=144, iso=3200, true_poses=True)
+    m = ingest.run(scene, ingest.IngestOptions(downscale=3), progress=False)
+    record = ingest.IngestOutput.read(scene)
+    assert (record.width, record.height) == (64, 48) and m["decisions"]["binning"]["value"] == 3
+    shot, read = record.noise_profile
+    assert [shot, read] == pytest.approx([p / 9 for p in noise_profile(3200)], rel=1e-12)
+    bayer, _, frames, _ = scene.load_ingest()
+    pattern = np.asarray(frames[0]["metadata"]["cfa_pattern"])
+    residuals, levels = [], []
+    for i, f in enumerate(frames):
+        clean = mosaic(read_exr(scene.artifact("synth", "linear", view=f["name"]))[0][..., :3], pattern)
+        binned, _ = bin_bayer(clean, 3)
+        residuals.append(np.asarray(bayer[i]) - binned)
+        levels.append(binned)
+    r, x = np.concatenate([a.ravel() for a in residuals]), np.concatenate([a.ravel() for a in levels])
+    edges = np.quantile(x, np.linspace(0, 1, 6))
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (x >= lo) & (x < hi)
+        predicted = np.mean(shot * x[sel] + read)
+        assert np.var(r[sel]) == pytest.approx(predicted, rel=0.08), (lo, hi)
+    poses.run(scene, poses.PosesOptions(), progress=False)
+    bounds.run(scene)
+    cams = load_views(scene).cameras
+    truth = json.loads(scene.artifact("synth", "cameras").read_text())["views"][0]["camera"]
+    assert (cams.width, cams.height) == (64, 48)
+    assert float(cams.intrinsics[0, 0]) == pytest.approx(truth["fx"] / 3, rel=1e-6)

@@ -74,7 +74,7 @@ def test_binning_halves_the_size(tmp_path):
     scene = make_scene(tmp_path / "s", views=2, width=64, height=48)
     m = ingest.run(scene, ingest.IngestOptions(bin2x2=True), progress=False)
     bayer, _, _, _ = scene.load_ingest()
-    assert bayer.shape == (2, 24, 32) and m["decisions"]["binning"]["value"] is True
+    assert bayer.shape == (2, 24, 32) and m["decisions"]["binning"]["value"] == 2
 
 
 def test_linear_dng_needs_no_bayer_mask(tmp_path):

@@ -231,20 +231,23 @@ def mosaic(rgb: np.ndarray, pattern) -> np.ndarray:
     return np.take_along_axis(rgb, np.argmax(bayer_mask(pattern, h, w), -1)[..., None], -1)[..., 0]
 
 
-def bin_bayer_2x2(bayer: np.ndarray, saturated: np.ndarray | None = None):
-    """Raw-domain 2× downsampling by 2×2 Bayer-block binning.
+def bin_bayer(bayer: np.ndarray, factor: int, saturated: np.ndarray | None = None):
+    """Raw-domain downsampling by `factor` by Bayer-block binning.
 
-    Each 4×4 block (2×2 CFA tiles) becomes one CFA tile: every output pixel is the mean of
-    the four same-colour pixels of its block, so the pattern is kept. Odd trailing rows and
+    Each 2F×2F block (F×F CFA tiles, F = `factor`) becomes one CFA tile: every output pixel is
+    the mean of the F² same-colour pixels of its block, so the pattern is kept and independent
+    noise of variance shot·x + read becomes (shot·x + read) / F² (x the binned signal): the
+    noise model stays the heteroscedastic line, both terms divided by F². Trailing rows and
     columns (less than a block) are dropped. A binned pixel is saturated if any input was.
     Returns (binned, saturated-or-None).
     """
-    h, w = (bayer.shape[0] // 4) * 4, (bayer.shape[1] // 4) * 4
+    f = int(factor)
+    h, w = (bayer.shape[0] // (2 * f)) * 2 * f, (bayer.shape[1] // (2 * f)) * 2 * f
 
     def blocks(a):
-        return a[:h, :w].reshape(h // 4, 2, 2, w // 4, 2, 2)
+        return a[:h, :w].reshape(h // (2 * f), f, 2, w // (2 * f), f, 2)
 
-    binned = blocks(bayer).mean(axis=(1, 4), dtype=np.float32).reshape(h // 2, w // 2)
+    binned = blocks(bayer).mean(axis=(1, 4), dtype=np.float32).reshape(h // f, w // f)
     if saturated is None:
         return binned, None
-    return binned, blocks(saturated).any(axis=(1, 4)).reshape(h // 2, w // 2)
+    return binned, blocks(saturated).any(axis=(1, 4)).reshape(h // f, w // f)

@@ -25,7 +25,7 @@ from rawtool.errors import RawtoolError
 from rawtool.io.arrays import NpyStackWriter
 from rawtool.io.dng import read_metadata, read_pixels
 from rawtool.progress import progress as progress_bar
-from rawtool.raw.cfa import bin_bayer_2x2, cfa_name
+from rawtool.raw.cfa import bin_bayer, cfa_name
 from rawtool.raw.colour import camera_to_rgb_matrix, raw_to_rgb_matrix
 from rawtool.raw.levels import normalise, saturated
 from rawtool.raw.noise import combine_estimates, estimate_noise
@@ -49,22 +49,22 @@ def shutter_label(t: float) -> str:
     return f"1/{1 / t:.0f} s" if t < 1 else f"{t:g} s"
 
 
-def tag_pair(profile, binned: bool) -> list[float] | None:
+def tag_pair(profile, factor: int) -> list[float] | None:
     """The (shot, read) pair of a DNG NoiseProfile (one pair, or one per colour plane: their
-    mean), divided by 4 for 2×2 binning (the mean of 4 pixels has a quarter of the variance)."""
+    mean), divided by F² for binning by F (the mean of F² pixels has 1/F² of the variance)."""
     if not profile or len(profile) < 2:
         return None
     pairs = np.asarray(profile[: len(profile) // 2 * 2], dtype=np.float64).reshape(-1, 2)
-    shot, read = pairs.mean(axis=0) / (4.0 if binned else 1.0)
+    shot, read = pairs.mean(axis=0) / float(factor) ** 2
     return [float(shot), float(read)]
 
 
-def scene_noise(frames: list, binned: bool) -> dict:
+def scene_noise(frames: list, factor: int) -> dict:
     """The scene's noise model: the NoiseProfile tag when every frame has one (the median over
     frames), else the estimate from the data (`rawtool.raw.noise.combine_estimates`: one fit
     through every frame's bins), else none. Returns {model, noise_profile, tag, untagged
     (frames without one), estimate}."""
-    tags = [tag_pair(fr["metadata"].get("noise_profile"), binned) for fr in frames]
+    tags = [tag_pair(fr["metadata"].get("noise_profile"), factor) for fr in frames]
     tag = [float(np.median([t[k] for t in tags])) for k in (0, 1)] if all(tags) else None
     estimates = [fr["noise_estimate"] for fr in frames if fr.get("noise_estimate")]
     estimate = combine_estimates(estimates) if estimates else {"channels": {}, "all": None, "frames": 0}
@@ -78,7 +78,7 @@ def scene_noise(frames: list, binned: bool) -> dict:
     return {"model": model, "noise_profile": pair, "tag": tag, "untagged": untagged, "estimate": estimate}
 
 
-def noise_reason(noise: dict, n_frames: int, binned: bool) -> str:
+def noise_reason(noise: dict, n_frames: int, factor: int) -> str:
     """The `noise_model` decision's why: the source, its (shot, read), and the estimate."""
     estimate, tag = noise["estimate"], noise["tag"]
 
@@ -92,7 +92,8 @@ def noise_reason(noise: dict, n_frames: int, binned: bool) -> str:
         else "nothing could be fitted to the data (a linear DNG, or no usable pixels)"
     )
     if noise["model"] == NOISE_TAG:
-        return f"every DNG has a NoiseProfile: {pair(tag)}{' (÷4 for --bin)' if binned else ''}; {fitted}"
+        binned = f" (÷{factor**2} for binning by {factor})" if factor > 1 else ""
+        return f"every DNG has a NoiseProfile: {pair(tag)}{binned}; {fitted}"
     untagged = f"{noise['untagged']} of {n_frames} frames have no NoiseProfile tag"
     if noise["model"] == NOISE_ESTIMATED:
         return f"{untagged}: {fitted}"
@@ -115,10 +116,24 @@ def _check_consistent(metas) -> None:
 class IngestOptions(Options):
     """Options of `rawtool ingest`."""
 
-    bin2x2: bool = option(False, "Downsample 2× by 2×2 Bayer-block binning.", flags=("--bin",))
+    bin2x2: bool = option(False, "Downsample 2× by Bayer-block binning (--downscale 2).", flags=("--bin",))
+    downscale: int = option(
+        1,
+        "Downsample F× by Bayer-block binning: each pixel the mean of F×F same-colour pixels (noise ÷ F²).",
+        min=1,
+    )
     exposure_time: float | None = option(
         None, "Shutter time in seconds for frames whose EXIF has none.", min=0, min_open=True
     )
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.bin2x2 and self.downscale not in (1, 2):
+            raise RawtoolError(f"--bin is --downscale 2; it contradicts --downscale {self.downscale}: give one")
+
+    def factor(self) -> int:
+        """The binning factor: --downscale, or 2 for --bin."""
+        return 2 if self.bin2x2 else self.downscale
 
 
 @dataclass
@@ -140,7 +155,7 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
     """Read SCENE/raw/* (DNG, or CR2, NEF, ARW, CRW, RAF, … through LibRaw) into normalised Bayer
     data + metadata; returns the manifest."""
     opts = opts or IngestOptions()
-    bin2x2, exposure_time = opts.bin2x2, opts.exposure_time
+    factor, exposure_time = opts.factor(), opts.exposure_time
     files = scene.raw_files()
     if not scene.raw_dir.is_dir():
         raise RawtoolError(
@@ -160,11 +175,11 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
     distinct = shutter_groups(times)
     t_ref = distinct[0]
     linear = metas[0].linear
-    if bin2x2 and linear:
-        raise RawtoolError(f"{files[0]}: --bin applies to CFA data; this is a linear DNG")
+    if factor > 1 and linear:
+        raise RawtoolError(f"{files[0]}: --bin / --downscale apply to CFA data; this is a linear DNG")
     h, w = metas[0].height, metas[0].width
-    if bin2x2:
-        h, w = h // 4 * 2, w // 4 * 2
+    if factor > 1:
+        h, w = h // (2 * factor) * 2, w // (2 * factor) * 2
     shape = (len(files), h, w, 3) if linear else (len(files), h, w)
     config = opts.config()
     inputs = raw_inputs(scene)
@@ -186,7 +201,7 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
             NpyStackWriter(wr.path("saturated"), shape, bool, resume=bool(frames)) as sat,
         ):
             for i, (f, m, t) in enumerate(progress_bar(todo, "ingest", "frame", progress), start=len(frames)):
-                z, s = normalised_frame(f, m, bin2x2)
+                z, s = normalised_frame(f, m, factor)
                 bayer.write(i, z)
                 sat.write(i, s)
                 t_noise = time.perf_counter()
@@ -214,9 +229,9 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         for m in metas:  # once every frame has been read: a file that fails says so in its one line alone
             for warning in m.warnings:
                 wr.warn(warning)
-        noise = scene_noise(frames, bin2x2)
+        noise = scene_noise(frames, factor)
         write_json_atomic(wr.path("frames"), {"frames": frames, "noise": noise})
-        wr.decide("noise_model", noise["model"], noise_reason(noise, len(frames), bin2x2))
+        wr.decide("noise_model", noise["model"], noise_reason(noise, len(frames), factor))
         wr.timings["noise_estimate_s"] = round(noise_s, 3)
 
         if len(distinct) == 1:
@@ -236,7 +251,7 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
             wr.decide("bayer_mask", False, "linear DNG (already demosaiced): no Bayer mask, no demosaic")
         else:
             wr.decide("bayer_mask", True, f"CFA data, pattern {cfa_name(metas[0].cfa_pattern)}")
-        wr.decide("binning", bin2x2, "2×2 Bayer-block binning (--bin)" if bin2x2 else "full resolution")
+        wr.decide("binning", factor, binning_reason(factor))
         sources = sorted({m.color_matrix_source for m in metas})
         wr.decide("color_matrix", sources, "the D65 colour matrix of each frame (eq. 20)")
         wr.decide(
@@ -266,11 +281,20 @@ def run(scene: Scene, opts: IngestOptions | None = None, progress: bool = True) 
         )
 
 
-def normalised_frame(path, meta, bin2x2: bool):
-    """(eq. 22 normalised float32 frame, saturation mask) of one raw file, binned if asked."""
+def normalised_frame(path, meta, factor: int):
+    """(eq. 22 normalised float32 frame, saturation mask) of one raw file, binned by `factor`."""
     dn = read_pixels(path, meta)
     z, s = normalise(dn, meta.black_level, meta.white_level), saturated(dn, meta.white_level)
-    return bin_bayer_2x2(z, s) if bin2x2 else (z, s)
+    return bin_bayer(z, factor, s) if factor > 1 else (z, s)
+
+
+def binning_reason(factor: int) -> str:
+    if factor == 1:
+        return "full resolution"
+    return (
+        f"{factor}× Bayer-block binning: each pixel the mean of {factor}×{factor} same-colour pixels, the pattern "
+        f"kept, noise variance ÷ {factor**2}; later stages scale the intrinsics to the binned size"
+    )
 
 
 STAGE = Stage(
