@@ -94,3 +94,29 @@ def test_interrupted_training_resumes(posed, tmp_path):
     m = json.loads((posed.stage_dir("train") / "manifest.json").read_text())
     assert m["decisions"]["resumed"]["value"] is True and m["figures"]["steps"] == 400
     assert not (posed.root / ".train.partial").exists()
+
+
+def test_train_downscale_bins_the_training_frames(tmp_path):
+    """`train --downscale 2`: the training targets are the ingested frames binned (Bayer blocks,
+    `bin_bayer`), the cameras' intrinsics halved, and the SNR the field is sized by is that of
+    the binned data (noise ÷ 4: about twice the full-size SNR); held-out scoring stays full size."""
+    import numpy as np
+
+    from rawtool.raw.cfa import bin_bayer
+
+    scene = make_scene(tmp_path / "s", views=4, width=64, height=48, true_poses=True, iso=3200)
+    ingest.run(scene, progress=False)
+    poses.run(scene, progress=False)
+    bounds.run(scene)
+    full = train.prepare(scene, train.TrainOptions(holdout=("view_000",)))
+    half = train.prepare(scene, train.TrainOptions(holdout=("view_000",), downscale=2))
+    assert tuple(half.data.targets.shape) == (3, 24, 32) and (half.data.cameras.width, half.data.cameras.height) == (
+        32,
+        24,
+    )
+    np.testing.assert_allclose(half.data.targets[0].numpy(), bin_bayer(full.data.targets[0].numpy(), 2)[0])
+    np.testing.assert_allclose(
+        half.data.cameras.intrinsics.numpy(), full.data.cameras.intrinsics.numpy() / 2, rtol=1e-6
+    )
+    assert 1.8 < half.snr / full.snr < 2.2, (full.snr, half.snr)
+    assert half.eval_size == full.eval_size == (64, 48)

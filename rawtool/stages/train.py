@@ -115,6 +115,12 @@ class TrainOptions(Options):
     holdout_every: int = option(8, "Hold out every N-th view.", min=2)
     holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
     border: int = option(4, "Pixels left out of the loss at each image border.", min=0)
+    downscale: int = option(
+        1,
+        "Train on the frames binned F× (Bayer-block binning, as `ingest --downscale`: noise ÷ F², intrinsics "
+        "scaled); held-out views are still scored against the full-size references.",
+        min=1,
+    )
     eval_views: int = option(3, "Held-out views scored during training (the first N).", min=1)
     eval_pixels: int = option(
         EVAL_PIXELS,
@@ -229,6 +235,15 @@ def field_reason(
     return f"SNR {snr:.1f}{source}: colour {cap}"
 
 
+def downscale_reason(factor: int, width: int, height: int) -> str:
+    if factor == 1:
+        return "trained on the frames as ingested"
+    return (
+        f"trained on the frames binned {factor}× ({width}×{height}; Bayer blocks, noise ÷ {factor**2}, intrinsics "
+        "scaled); held out views scored against the full-size references"
+    )
+
+
 def holdout_reason(opts: TrainOptions) -> str:
     return "named views" if opts.holdout else f"every {opts.holdout_every}th view"
 
@@ -298,7 +313,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from nerf.rays import contracted_space_for, ndc_space_for
     from nerf.views import render_view, resize_cameras
     from rawtool.raw.align import aligned_srgb, psnr, ssim
-    from rawtool.raw.cfa import demosaic_bilinear
+    from rawtool.raw.cfa import bin_bayer, demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
     from rawtool.stages.ingest import IngestOutput
     from rawtool.stages.views import ground_truth, load_views, split
@@ -329,12 +344,24 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     space = (
         ndc_space_for(cameras, views.near, views.far) if views.layout == "forward" else contracted_space_for(cameras)
     )
-    mask = training_mask(h, w, opts.border, sat if bool(sat.any()) else None)
     sel = torch.tensor(train_idx)
+    f = opts.downscale
+    if f > 1 and (linear or not raw_mode):
+        raise RawtoolError(f"--downscale {f}: Bayer-block binning needs CFA data and --mode raw")
+    train_targets, train_sat, tw, th = targets[sel], sat[sel], w, h
+    if f > 1:  # each 2f×2f block one CFA tile (`bin_bayer`); the cameras cover the blocks binned
+        pairs = [bin_bayer(t.numpy(), f, s.numpy()) for t, s in zip(train_targets, train_sat)]
+        train_targets = torch.from_numpy(np.stack([b for b, _ in pairs]))
+        train_sat = torch.from_numpy(np.stack([s for _, s in pairs]))
+        th, tw = train_targets.shape[1:3]
+    train_cams = resize_cameras(
+        type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], tw * f, th * f), tw, th
+    )
+    mask = training_mask(th, tw, opts.border, train_sat if bool(train_sat.any()) else None)
     data = trainer.TrainData(
-        cameras=type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], w, h),
-        targets=targets[sel],
-        mask=mask[sel] if mask.dim() == 3 else mask,
+        cameras=train_cams,
+        targets=train_targets,
+        mask=mask,
         pattern=pattern if (raw_mode and not linear) else None,
         ratio=ratio[sel] if multi and raw_mode else None,
         shutter=shutter[sel] if multi and raw_mode else None,
@@ -373,12 +400,13 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         return {"psnr": float(np.mean([s[0] for s in scores])), "ssim": float(np.mean([s[1] for s in scores]))}
 
     ingested = IngestOutput.read(scene)
-    snr = signal_to_noise(stack[train_idx], ingested.noise_profile)
+    profile = ingested.noise_profile and [v / f**2 for v in ingested.noise_profile]  # binning: noise ÷ F²
+    snr = signal_to_noise(train_targets if f > 1 else stack[train_idx], profile)
     noisy = [psnr(*aligned_srgb(noisy_rgb[i], t, raw_to_rgb)) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
         space,
-        opts.train_config(space, w, h, snr),
+        opts.train_config(space, tw, th, snr),
         evaluate,
         names,
         train_idx,
@@ -456,6 +484,9 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
             field_reason(p.snr, trainer.LOW_SNR, opts.trainer, p.noise_model, cfg.tv_weight),
         )
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
+        wr.decide(
+            "downscale", opts.downscale, downscale_reason(opts.downscale, data.cameras.width, data.cameras.height)
+        )
         wr.decide("ranks", world, ranks_reason(world, opts.device))
         width, height = data.cameras.width, data.cameras.height
         wr.decide("heldout_size", list(p.eval_size), eval_size_reason(p.eval_size, width, height))
