@@ -197,6 +197,9 @@ def test_real_canon_s40_crw_files_ingest_and_tonemap_through_libraw(tmp_path):
         xyz = np.asarray(raw.rgb_xyz_matrix)[:3]
     first = frames[0]["metadata"]
     assert first["black_level"] == [[32, 32], [32, 32]] and first["white_level"] == 1023
+    from rawtool.io.dng import read_layout
+
+    assert read_layout(scene / "raw" / "CRW_0117.CRW") == (2312, 1720, 1)  # the header alone, for `poses`
     np.testing.assert_allclose(first["as_shot_neutral"], wb[1] / wb[:3], rtol=1e-9)
     np.testing.assert_allclose(first["color_matrix"], xyz, atol=1e-6)
     bayer = np.load(scene / "ingest" / "bayer.npy", mmap_mode="r")

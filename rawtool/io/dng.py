@@ -446,8 +446,9 @@ def read_layout(path, sidecar=None) -> tuple[int, int, int]:
     orientation from `sidecar` when it has one): what `rawtool poses` needs to turn camera JPEGs
     into the raw frames' pixel orientation, without the rest of the metadata."""
     if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
-        meta = read_metadata(path, sidecar)
-        return meta.width, meta.height, meta.orientation
+        from rawtool.io import libraw
+
+        return libraw.read_layout(path, sidecar)
     path = str(path)
     with _open_tiff(path) as (tiff, _):
         tags = _file_tags(tiff, path)

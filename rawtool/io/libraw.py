@@ -128,6 +128,16 @@ def read_metadata(path, sidecar=None) -> RawMetadata:
     )
 
 
+def read_layout(path, sidecar=None) -> tuple[int, int, int]:
+    """(width, height, EXIF orientation) of the visible area from LibRaw's header data alone
+    (no decoding; the sidecar's Orientation where it has one)."""
+    with _open(str(path)) as raw:
+        width, height, flip = int(raw.sizes.width), int(raw.sizes.height), int(raw.sizes.flip)
+    tags = sidecar_tags(sidecar) if sidecar is not None else {}
+    shown = parse_orientation(tags["Orientation"]) if "Orientation" in tags else None
+    return width, height, shown or FLIP_TO_EXIF.get(flip, 1)
+
+
 def _value(tags: dict, name: str, libraw: float, side: str, attribute: str) -> tuple[float | None, str]:
     """(value, where from) of ExposureTime or ISO: the sidecar's when it has a positive one,
     else LibRaw's when positive, else None."""
