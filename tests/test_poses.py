@@ -430,15 +430,20 @@ def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, t
             write_tagged_jpeg(jpg, exif_orient(stored, 8), 6)
             expected[jpg.name] = 6
     assert image_header(mixed.images_dir / "view_001.jpg")[:2] == (120, 160)
-    a = stage.run(plain, stage.PosesOptions(), progress=False)
-    b = stage.run(mixed, stage.PosesOptions(), progress=False)
+    pinhole = stage.PosesOptions(camera_model="SIMPLE_PINHOLE")  # synth's lens: no focal-distortion trade-off
+    a = stage.run(plain, pinhole, progress=False)
+    b = stage.run(mixed, pinhole, progress=False)
     assert b["decisions"]["orientation"]["value"] == expected, b["decisions"]["orientation"]
     assert "orientation" in a["decisions"] and a["decisions"]["orientation"]["value"] == {}
     assert a["figures"]["registered"] == b["figures"]["registered"] == 10
     ca, cb = (stage.PosesOutput.cameras(s) for s in (plain, mixed))
     assert (cb.width, cb.height) == (160, 120)  # COLMAP saw the raw frames' landscape pixels
-    assert abs(cb.fx / ca.fx - 1) < 0.05  # COLMAP on re-encoded 160×120 JPEGs: ±3 %
+    assert abs(cb.fx / ca.fx - 1) < 0.02, (ca.fx, cb.fx)
     e = g.pose_errors(cb.select(ca.names).c2w, ca.c2w)
+    print(
+        f"orientation: fx {ca.fx:.2f} / {cb.fx:.2f}, rotation {e['rotation_error_deg'].max():.3f}°, centres "
+        f"{e['position_error'].max() / e['spread']:.4f} of the spread"
+    )
     assert e["rotation_error_deg"].max() < 0.5, e["rotation_error_deg"]
     assert e["position_error"].max() < 0.02 * e["spread"]
     turned = mixed.stage_dir("poses") / "images" / "view_001.jpg"
