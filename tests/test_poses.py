@@ -408,7 +408,8 @@ def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, t
     or stored as the sensor's with tag 6, and one JPEG turned the other way yet tagged so that it
     shows as stored. COLMAP, which reads pixels as stored, is given every image in its raw
     frame's pixel orientation, so the poses are those of the untouched scene (the known rotation
-    undone before COLMAP: no rotation left between the two), and fit the raw data."""
+    undone before COLMAP: no rotation left between the two; COLMAP on the re-encoded JPEGs differs
+    from run to run by ~2 %), and fit the raw data."""
     from conftest import copy_scene
 
     from rawtool.io.images import image_header, read_frame
@@ -438,14 +439,10 @@ def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, t
     assert a["figures"]["registered"] == b["figures"]["registered"] == 10
     ca, cb = (stage.PosesOutput.cameras(s) for s in (plain, mixed))
     assert (cb.width, cb.height) == (160, 120)  # COLMAP saw the raw frames' landscape pixels
-    assert abs(cb.fx / ca.fx - 1) < 0.02, (ca.fx, cb.fx)
+    assert abs(cb.fx / ca.fx - 1) < 0.04, (ca.fx, cb.fx)  # two runs agree to 1.6-1.7 % here
     e = g.pose_errors(cb.select(ca.names).c2w, ca.c2w)
-    print(
-        f"orientation: fx {ca.fx:.2f} / {cb.fx:.2f}, rotation {e['rotation_error_deg'].max():.3f}°, centres "
-        f"{e['position_error'].max() / e['spread']:.4f} of the spread"
-    )
-    assert e["rotation_error_deg"].max() < 0.5, e["rotation_error_deg"]
-    assert e["position_error"].max() < 0.02 * e["spread"]
+    assert e["rotation_error_deg"].max() < 1.0, e["rotation_error_deg"]  # 0.2-0.4° here; a wrong turn: 90-180°
+    assert e["position_error"].max() < 0.04 * e["spread"]  # 1.1-1.9 % here
     turned = mixed.stage_dir("poses") / "images" / "view_001.jpg"
     assert image_header(turned)[:2] == (160, 120)
     assert json.loads(mixed.artifact("poses", "cameras").read_text())["views"][1]["file"] == "poses/images/view_001.jpg"
