@@ -378,3 +378,142 @@ def test_no_images_at_all(tmp_path):
     (tmp_path / "empty").mkdir()
     assert_one_line_error(run_cli("poses", tmp_path / "empty"), "no images")
     assert_one_line_error(run_cli("poses", tmp_path / "missing"), "no such scene folder")
+
+
+# -- orientation -------------------------------------------------------------------------------------
+
+
+def set_dng_orientation(path, code: int) -> None:
+    """Overwrite a DNG's Orientation tag in place (synth writes one, 1)."""
+    import tifffile
+
+    with tifffile.TiffFile(path, mode="r+b") as tif:
+        tif.pages.first.tags["Orientation"].overwrite(code)
+
+
+def write_tagged_jpeg(path, pixels, code: int) -> None:
+    """A JPEG whose EXIF Orientation is `code` (how a phone stores a portrait shot)."""
+    import OpenImageIO as oiio
+
+    out = oiio.ImageOutput.create(str(path))
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], 3, "uint8")
+    spec.attribute("Orientation", code)
+    spec.attribute("Compression", "jpeg:95")
+    assert out.open(str(path), spec) and out.write_image(np.ascontiguousarray(pixels)) and out.close()
+
+
+def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, tmp_path):
+    """A phone's mix: portrait shots whose raw frames are tagged Orientation 6 (pixels in the
+    sensor's landscape), their JPEGs either turned upright by the app (pixels rotated, no tag)
+    or stored as the sensor's with tag 6, and one JPEG turned the other way yet tagged so that it
+    shows as stored. COLMAP, which reads pixels as stored, is given every image in its raw
+    frame's pixel orientation, so the poses are those of the untouched scene (the known rotation
+    undone before COLMAP: no rotation left between the two; COLMAP on the re-encoded JPEGs differs
+    from run to run by ~2 %), and fit the raw data."""
+    from conftest import copy_scene
+
+    from rawtool.io.images import image_header, read_frame
+    from rawtool.orientation import exif_orient
+
+    plain = copy_scene(photos_scene, tmp_path / "plain")
+    mixed = copy_scene(photos_scene, tmp_path / "mixed")
+    expected = {}
+    for k, jpg in enumerate(sorted(mixed.images_dir.glob("*.jpg"))):
+        stored = read_frame(jpg)
+        if k % 3 == 1:  # upright pixels, no tag: turned back by 8 (90° anticlockwise)
+            set_dng_orientation(mixed.raw_dir / f"{jpg.stem}.dng", 6)
+            write_jpeg(jpg, exif_orient(stored, 6))
+            expected[jpg.name] = 8
+        elif k % 3 == 2:  # the sensor's pixels with tag 6: as they are
+            set_dng_orientation(mixed.raw_dir / f"{jpg.stem}.dng", 6)
+            write_tagged_jpeg(jpg, stored, 6)
+        elif k == 3:  # turned anticlockwise, tagged 6: shows as stored, and the raw frame is untagged
+            write_tagged_jpeg(jpg, exif_orient(stored, 8), 6)
+            expected[jpg.name] = 6
+    assert image_header(mixed.images_dir / "view_001.jpg")[:2] == (120, 160)
+    pinhole = stage.PosesOptions(camera_model="SIMPLE_PINHOLE")  # synth's lens: no focal-distortion trade-off
+    a = stage.run(plain, pinhole, progress=False)
+    b = stage.run(mixed, pinhole, progress=False)
+    assert b["decisions"]["orientation"]["value"] == expected, b["decisions"]["orientation"]
+    assert "orientation" in a["decisions"] and a["decisions"]["orientation"]["value"] == {}
+    assert a["figures"]["registered"] == b["figures"]["registered"] == 10
+    ca, cb = (stage.PosesOutput.cameras(s) for s in (plain, mixed))
+    assert (cb.width, cb.height) == (160, 120)  # COLMAP saw the raw frames' landscape pixels
+    assert abs(cb.fx / ca.fx - 1) < 0.04, (ca.fx, cb.fx)  # two runs agree to 1.6-1.7 % here
+    e = g.pose_errors(cb.select(ca.names).c2w, ca.c2w)
+    assert e["rotation_error_deg"].max() < 1.0, e["rotation_error_deg"]  # 0.2-0.4° here; a wrong turn: 90-180°
+    assert e["position_error"].max() < 0.04 * e["spread"]  # 1.1-1.9 % here
+    turned = mixed.stage_dir("poses") / "images" / "view_001.jpg"
+    assert image_header(turned)[:2] == (160, 120)
+    assert json.loads(mixed.artifact("poses", "cameras").read_text())["views"][1]["file"] == "poses/images/view_001.jpg"
+
+
+def test_a_jpeg_turned_without_a_tag_is_one_line(photos_scene, tmp_path):
+    from conftest import copy_scene
+
+    from rawtool.io.images import read_frame
+    from rawtool.orientation import exif_orient
+
+    scene = copy_scene(photos_scene, tmp_path / "s")
+    jpg = scene.images_dir / "view_002.jpg"
+    write_jpeg(jpg, exif_orient(read_frame(jpg), 6))
+    r = run_cli("poses", scene.root)
+    assert_one_line_error(r, "view_002.jpg: 120×160 once turned into its raw frame's orientation")
+    assert_nothing_written(scene.root)
+
+
+# -- poses from another tool: transforms.json ---------------------------------------------------------
+
+
+def test_transforms_json_round_trip_and_bounds_by_triangulation(photos_scene, tmp_path):
+    """poses' own transforms.json export, shipped in a scene, is read instead of running COLMAP:
+    the same cameras within 1e-6 (intrinsics, distortion, camera-to-world). It ships no 3D
+    points, so bounds triangulates matched features on those poses (COLMAP's point
+    triangulator, poses fixed) and finds per-image bounds close to those of the COLMAP model;
+    with --near/--far it needs no points."""
+    from conftest import copy_scene
+
+    ran = copy_scene(photos_scene, tmp_path / "ran")
+    stage.run(ran, stage.PosesOptions(), progress=False)
+    first = bounds.run(ran)
+    shipped = copy_scene(photos_scene, tmp_path / "shipped")
+    shutil.copy(ran.artifact("poses", "transforms"), shipped.root / "transforms.json")
+    m = stage.run(shipped, stage.PosesOptions(), progress=False)
+    assert m["output"]["source"] == "transforms.json" and m["decisions"]["colmap"]["value"] == "skipped"
+    a, b = stage.PosesOutput.cameras(ran), stage.PosesOutput.cameras(shipped)
+    assert a.names == b.names and (a.width, a.height) == (b.width, b.height)
+    np.testing.assert_allclose(b.intrinsics + b.distortion, a.intrinsics + a.distortion, atol=1e-6)
+    np.testing.assert_allclose(b.c2w, a.c2w, atol=1e-6)
+    second = bounds.run(shipped)
+    assert second["decisions"]["source"]["value"] == "sparse/0" and (shipped.stage_dir("bounds") / "sparse/0").is_dir()
+    assert second["decisions"]["triangulation"]["value"]["points3D"] > 100
+    views = lambda s: {v["name"]: v for v in json.loads(s.artifact("bounds", "bounds").read_text())["views"]}  # noqa: E731
+    va, vb = views(ran), views(shipped)
+    for n in va:
+        assert abs(vb[n]["near"] / va[n]["near"] - 1) < 0.05 and abs(vb[n]["far"] / va[n]["far"] - 1) < 0.05, n
+    assert abs(second["output"]["near"] / first["output"]["near"] - 1) < 0.05
+    given = bounds.run(shipped, bounds.BoundsOptions(near=1.5, far=9.0))
+    assert given["decisions"]["source"]["value"] == "--near/--far" and given["output"]["near"] == 1.5
+
+
+def test_instant_ngp_transforms_json_reads_its_angle_and_3x4_matrices(tmp_path):
+    """instant-ngp's variant: camera_angle_x instead of fl_x, no camera_model (pinhole), 3×4
+    matrices, file paths without an extension; bad ones are one line naming the file."""
+    c2w = np.eye(4)[:3]
+    obj = {"camera_angle_x": 2 * np.arctan(32 / 40), "w": 64, "h": 48, "frames": []}
+    obj["frames"] = [
+        {"file_path": f"./images/v{i}", "transform_matrix": (c2w + [[0, 0, 0, i]] * 3).tolist()} for i in range(3)
+    ]
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    cams, files = colmap.read_transforms_json(tmp_path / "transforms.json")
+    assert cams.model == "PINHOLE" and cams.names == ("v0", "v1", "v2") and files[0] == "./images/v0"
+    np.testing.assert_allclose(cams.intrinsics, (40, 40, 32, 24))
+    np.testing.assert_allclose(cams.c2w[1, :3, :3], np.diag([1, -1, -1]))  # OpenGL axes → OpenCV
+    obj["frames"][1]["fl_x"] = 41.0
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    with pytest.raises(Exception, match="frame 1 has other intrinsics"):
+        colmap.read_transforms_json(tmp_path / "transforms.json")
+    obj["camera_model"] = "OPENCV_FISHEYE"
+    (tmp_path / "transforms.json").write_text(json.dumps(obj))
+    with pytest.raises(Exception, match="OPENCV_FISHEYE"):
+        colmap.read_transforms_json(tmp_path / "transforms.json")

@@ -31,8 +31,9 @@ import rawpy
 import tifffile
 
 from rawtool.errors import RawtoolError
+from rawtool.orientation import parse as parse_orientation
 from rawtool.raw.cfa import CFA_PATTERNS, cfa_name, parse_cfa
-from rawtool.scene import atomic_path
+from rawtool.scene import LIBRAW_SUFFIXES, atomic_path
 
 CFA, LINEAR_RAW = 32803, 34892
 D65 = 21
@@ -94,6 +95,7 @@ METADATA_TAGS = (
     "Make",
     "Model",
     "UniqueCameraModel",
+    "Orientation",
 )
 TEXT_TAGS = {"Make", "Model", "UniqueCameraModel"}
 EXIFTOOL_NAMES = {"ISO": "ISOSpeedRatings", "PhotographicSensitivity": "ISOSpeedRatings"}
@@ -121,6 +123,8 @@ class RawMetadata:
     camera: str
     compression: int
     tag_source: str
+    orientation: int = 1  # the DNG Orientation tag (IFD0; 1 when absent): how the stored pixels are shown
+    sources: dict = field(default_factory=dict)  # value → where from (non-DNG raws, `rawtool.io.libraw`)
     warnings: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
@@ -140,8 +144,13 @@ def read_metadata(path, sidecar=None) -> RawMetadata:
     its illuminant is D65, else the one whose illuminant is closest to D65 in mired, else the
     only one present (with a warning). Missing WhiteLevel (→ 2^bits − 1) and BlackLevel (→ 0)
     are warnings; a missing colour matrix or AsShotNeutral, WhiteLevel ≤ BlackLevel and a
-    non-Bayer CFA raise RawtoolError.
+    non-Bayer CFA raise RawtoolError. Other raw formats (`LIBRAW_SUFFIXES`: CR2, NEF, ARW, …)
+    are read by `rawtool.io.libraw`.
     """
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        from rawtool.io import libraw
+
+        return libraw.read_metadata(path, sidecar)
     path = str(path)
     with _open_tiff(path) as (tiff, log):
         tags = _file_tags(tiff, path)
@@ -149,7 +158,7 @@ def read_metadata(path, sidecar=None) -> RawMetadata:
     source = "tifffile"
     if sidecar is not None:
         layout = {name: tags[name] for name in LAYOUT_TAGS if name in tags}
-        tags = {**_sidecar_tags(sidecar), **layout}
+        tags = {**sidecar_tags(sidecar), **layout}
         source = f"exiftool sidecar {sidecar}"
     return _parse_metadata(tags, path, source, warnings)
 
@@ -162,6 +171,10 @@ def read_pixels(path, meta: RawMetadata) -> np.ndarray:
     TIFF, is truncated or corrupt, uses a compression LibRaw cannot decode, lacks pixel data,
     or whose pixels are all 0.
     """
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        from rawtool.io import libraw
+
+        return libraw.read_pixels(path, meta)
     path = str(path)
     with _open_tiff(path) as (tiff, _):
         raw = _raw_ifd(tiff.pages.first, path)
@@ -203,12 +216,14 @@ def write_dng(
     make="rawtool",
     model="synthetic",
     active_area=None,
+    orientation=1,
 ) -> None:
     """Write the uint16 H×W `mosaic` (the whole sensor) as a CFA DNG 1.4, atomically.
 
     `cfa_pattern` (a name such as 'RGGB' or a channel-index array) and `black_level` (scalar or
     2×2) are relative to the ActiveArea origin, as DNG stores them; `active_area` is
-    (top, left, bottom, right), default the whole mosaic. ExposureTime and ISOSpeedRatings go
+    (top, left, bottom, right), default the whole mosaic; `orientation` the Orientation tag
+    (1-8, how the stored pixels are shown). ExposureTime and ISOSpeedRatings go
     in IFD0. A tag argument given as None (an illuminant too) is left out, for fixtures of
     incomplete files. rawpy reads the pixels back bit-exact.
     """
@@ -224,6 +239,7 @@ def write_dng(
 
     entries = [  # (code, tifffile type, values); None values are left out
         (254, "I", [0]),  # NewSubfileType: the main image
+        (274, "H", one(orientation)),  # Orientation
         (50706, "B", [1, 4, 0, 0]),  # DNGVersion
         (50707, "B", [1, 1, 0, 0]),  # DNGBackwardVersion
         (50708, "s", f"{make} {model}"),  # UniqueCameraModel
@@ -309,7 +325,8 @@ def _file_tags(tiff, path) -> dict:
         for name in ("ExposureTime", "ISOSpeedRatings")
         if name in exif
     }
-    return tags | _ifd_tags(ifd0, METADATA_TAGS) | _ifd_tags(raw, LAYOUT_TAGS + METADATA_TAGS)
+    shown = _ifd_tags(ifd0, ("Orientation",))  # IFD0's alone (DNG spec): a raw SubIFD's would not count
+    return tags | _ifd_tags(ifd0, METADATA_TAGS) | _ifd_tags(raw, LAYOUT_TAGS + METADATA_TAGS) | shown
 
 
 def _ifd_tags(page, names) -> dict:
@@ -332,7 +349,7 @@ def _numbers(value, rational=False) -> np.ndarray:
     return numbers
 
 
-def _sidecar_tags(sidecar) -> dict:
+def sidecar_tags(sidecar) -> dict:
     """The metadata tags of an `exiftool -json` (or `-json -n`, or `-G`) file, by TIFF name."""
     try:
         records = json.loads(Path(sidecar).read_text())
@@ -345,12 +362,16 @@ def _sidecar_tags(sidecar) -> dict:
             f"{sidecar}: not an exiftool -json sidecar (a JSON list holding one "
             "object): write it with `exiftool -json RAW > SIDECAR`"
         )
-    tags = {}
+    tags, shutter = {}, None
     for key, value in records[0].items():
         name = key.rpartition(":")[2]  # drop a `-G` group prefix such as "EXIF:"
         name = EXIFTOOL_NAMES.get(name, name)
         if name in METADATA_TAGS:
             tags[name] = str(value) if name in TEXT_TAGS else _exiftool_value(value)
+        elif name == "ShutterSpeed":  # exiftool's composite of ExposureTime, all the official code reads
+            shutter = _exiftool_value(value)
+    if "ExposureTime" not in tags and shutter is not None:
+        tags["ExposureTime"] = shutter
     return tags
 
 
@@ -385,6 +406,7 @@ def _parse_metadata(tags, path, source, warnings) -> RawMetadata:
     if iso is None:
         warnings.append(f"{path}: no ISO (ISOSpeedRatings missing or 0)")
     noise = _values(tags, "NoiseProfile", path)
+    orientation = _orientation(tags, path, warnings)
     baseline = _values(tags, "BaselineExposure", path, (1,))
     return RawMetadata(
         path=path,
@@ -404,8 +426,37 @@ def _parse_metadata(tags, path, source, warnings) -> RawMetadata:
         camera=_camera(tags),
         compression=int(tags.get("Compression", [1])[0]),
         tag_source=source,
+        orientation=orientation,
         warnings=warnings,
     )
+
+
+def _orientation(tags, path, warnings) -> int:
+    """The Orientation tag as a code 1-8 (1 when absent; a warning and 1 when it is none)."""
+    if "Orientation" not in tags:
+        return 1
+    code = parse_orientation(tags["Orientation"])
+    if code is None:
+        warnings.append(f"{path}: Orientation {tags['Orientation']!r} is not a code 1-8: taken as 1 (as stored)")
+    return code or 1
+
+
+def read_layout(path, sidecar=None) -> tuple[int, int, int]:
+    """(width, height, Orientation) of a raw file's visible area, from its header (the
+    orientation from `sidecar` when it has one): what `rawtool poses` needs to turn camera JPEGs
+    into the raw frames' pixel orientation, without the rest of the metadata."""
+    if Path(path).suffix.lower() in LIBRAW_SUFFIXES:
+        from rawtool.io import libraw
+
+        return libraw.read_layout(path, sidecar)
+    path = str(path)
+    with _open_tiff(path) as (tiff, _):
+        tags = _file_tags(tiff, path)
+    if sidecar is not None:
+        tags |= {k: v for k, v in sidecar_tags(sidecar).items() if k == "Orientation"}
+    linear = bool(tags["PhotometricInterpretation"][0] == LINEAR_RAW)
+    top, left, bottom, right, _ = _visible_area(tags, path, linear)
+    return right - left, bottom - top, _orientation(tags, path, [])
 
 
 def _values(tags, name, path, counts=(), required=None) -> np.ndarray | None:
