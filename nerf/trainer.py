@@ -161,9 +161,11 @@ def field_size(space, width: int, height: int, snr: float | None = None, longest
 # Sampling in the contracted 360° space. Measured on the `360` preset (28 views of 240×180,
 # true poses, 1000 steps, held-out PSNR; noisy input 28.94 dB): the NDC defaults (32 samples,
 # occupancy 64³, colour 128³) 18.49 dB; 64 samples and occupancy 128³ 19.79; + 32 importance
-# samples 20.33; + colour 256³ 21.31 dB (SSIM 0.51 → 0.69) for 2.7× the step time. Without
-# importance samples a finer grid lost (colour VM 384³ 11.5 dB, density 128³ 16.7 dB): 32 samples
-# along a ray lie 2 cells of 128³ apart, and the vertices between them never learn.
+# samples 20.33; rays between the scene's bounds and centred on the focus point 18.95 (seed 0)
+# and 20.70 (seed 1), so ±1 dB is run-to-run spread at this length; + colour 256³ 21.31 dB
+# (SSIM 0.51 → 0.69), each step ~2.7× the first's. Without importance samples a finer grid lost
+# (colour VM 384³ 11.5 dB, density 128³ 16.7 dB): 32 samples along a ray lie 2 cells of 128³
+# apart, and the vertices between them never learn.
 SAMPLING_360 = {"samples_per_ray": 64, "occupancy_resolution": (128, 128, 128), "importance_samples": 32}
 
 
@@ -265,11 +267,13 @@ def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, i
     `shard` (rank, world), that rank's n / world of them (every rank draws the same n)."""
     cams = data.cameras
     total = len(cams) * cams.height * cams.width
-    mask = None if data.mask is None else data.mask.expand(len(cams), cams.height, cams.width).reshape(-1)
+    # One image's mask (H, W) or one per image (N, H, W), indexed in place: expanding an (H, W) mask to
+    # N images copied N·H·W bytes on every step (240 MB for twenty 12 MP frames).
+    mask = None if data.mask is None else data.mask.reshape(-1)
     chosen = torch.empty(0, dtype=torch.long)
     while len(chosen) < n:
         draw = torch.randint(0, total, (2 * n,), generator=generator)
-        chosen = torch.cat([chosen, draw if mask is None else draw[mask[draw]]])
+        chosen = torch.cat([chosen, draw if mask is None else draw[mask[draw % mask.numel()]]])
     rank, world = shard
     flat = chosen[rank * n // world : (rank + 1) * n // world]
     image, u, v = pixel_centres(cams, flat)

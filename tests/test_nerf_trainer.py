@@ -231,3 +231,21 @@ def test_train_data_reference_shutter():
         shutter=torch.tensor([1, 0, 1]),
     )
     assert data.n_shutters == 2 and data.reference_shutter == 0
+
+
+def test_sample_batch_draws_only_trainable_pixels():
+    from nerf.rays import make_cameras
+    from nerf.trainer import TrainData, sample_batch
+
+    n, h, w = 3, 12, 16
+    cams = make_cameras(torch.eye(4).repeat(n, 1, 1), [[20.0, 20.0, w / 2, h / 2]] * n, w, h)
+    targets = torch.arange(n * h * w, dtype=torch.float32).reshape(n, h, w)  # each pixel's flat index
+    shared = torch.zeros(h, w, dtype=torch.bool)
+    shared[2:5, 3:9] = True  # one mask for every image
+    own = torch.zeros(n, h, w, dtype=torch.bool)
+    own[1, 7, 2] = own[2, 0, 15] = True  # one mask per image
+    for mask in (shared, own):
+        data = TrainData(cams, targets, mask, pattern=((0, 1), (1, 2)))
+        _, _, target, *_ = sample_batch(data, 500, torch.Generator().manual_seed(0), "cpu")
+        flat = target.sum(-1).long()  # the Bayer one-hot keeps one channel: the index itself
+        assert len(flat) == 500 and bool(mask.expand(n, h, w).reshape(-1)[flat].all())
