@@ -6,8 +6,9 @@ object, noisy input vs LDR NeRF vs RawNeRF: results/table2/.
 The scene is the world of `rawtool synth --preset object` (a cluster of objects on black).
 With `--rig hemisphere` it is that command's scene itself (views on the upper hemisphere,
 --no-noise; its clean linear EXRs in camera RGB and its foreground masks are the data); with
-`--rig forward` (the default: the 360° contracted space does not yet train on this CPU) the
-same world is rendered here by synth's functions from forward-facing cameras (NDC space).
+`--rig forward` (the default: 1000 steps of the NDC space fit this CPU's time; the contracted
+space trains, but slower) the same world is rendered here by synth's functions from
+forward-facing cameras (NDC space).
 As §5.3, there is no mosaic, demosaic or quantisation: at shutter t each view is x·L·t plus
 Gaussian shot + read noise of a real sensor model at ISO 3200 (`rawtool.raw.noise`:
 variance shot·s + read at signal s), in float, unclipped. The light level L is set once so
@@ -25,6 +26,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -116,7 +118,7 @@ def forward_views(n: int, size: int):
         depths.append(depth[np.isfinite(depth)])
         records.append({"name": f"view_{i:03d}", "camera": cam.to_json()})
     seen = np.concatenate(depths)
-    bounds = (0.9 * float(seen.min()), 1.1 * float(seen.max()))
+    bounds = ("forward", 0.9 * float(seen.min()), 1.1 * float(seen.max()))
     cams = Cameras.from_synth_views(records).to_nerf()
     names = [r["name"] for r in records]
     return names, cams, np.stack(clean), np.stack(masks), np.asarray(sensor.raw_to_rgb, np.float64), bounds
@@ -151,22 +153,29 @@ def scores(pred_srgb, truth_srgb, masks) -> dict:
 def train_one(
     method, targets, cams, train_idx, test_idx, truth_srgb, masks, raw_to_rgb, white, gain, steps, out_dir, bounds
 ):
-    """Train one model; returns (held-out sRGB renders, its metrics rows)."""
+    """Train one model; returns (held-out sRGB renders, its metrics rows). `bounds`: ("forward"
+    or "360", near, far)."""
     import torch
 
     from nerf import trainer
     from nerf.config import TrainConfig
     from nerf.rays import Cameras, contracted_space_for, ndc_space_for
     from nerf.views import render_view
+    from rawtool.geometry import focus_point
     from rawtool.raw.align import psnr
 
     sel = torch.tensor(train_idx)
     train_cams = Cameras(cams.c2w[sel], cams.intrinsics[sel], cams.distortion[sel], cams.width, cams.height)
-    space = contracted_space_for(train_cams) if bounds is None else ndc_space_for(train_cams, *bounds)
+    layout, near, far = bounds
+    if layout == "360":  # the hemisphere: between the bounds, centred on the focus point, as `rawtool train`
+        space = contracted_space_for(train_cams, near, far, focus_point(train_cams.c2w.numpy()))
+    else:
+        space = ndc_space_for(train_cams, near, far)
     raw = method == "RawNeRF"
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)
     cfg = trainer.sized(cfg, *trainer.field_size(space, cams.width, cams.height, None))
+    cfg = replace(cfg, **trainer.sampling_for(space))
 
     def display(model, i):
         pred = render_view(model, cams, i)
@@ -205,7 +214,7 @@ def main(argv: list[str]) -> int:
         choices=("hemisphere", "forward"),
         default="forward",
         help="cameras: forward-facing (NDC; default) or the hemisphere of `synth --preset object` (360°, the "
-        "contracted space, which does not yet train on a CPU: 9.8 dB at ∞ after 300 steps)",
+        "contracted space: 21.5 dB at ∞ after 300 steps)",
     )
     args = ap.parse_args(argv)
     shutters = args.shutters or (list(SHUTTERS) if args.full else ["inf", "1/30", "1/240"])
@@ -221,7 +230,9 @@ def main(argv: list[str]) -> int:
     else:
         if not (scene / "synth" / "manifest.json").is_file():
             make_scene(scene, args.full)
-        (names, cams, clean, masks, raw_to_rgb), bounds = load(scene), None
+        (names, cams, clean, masks, raw_to_rgb) = load(scene)
+        depth = json.loads((scene / "synth" / "manifest.json").read_text())["figures"]
+        bounds = ("360", 0.9 * depth["depth_min"], 1.1 * depth["depth_max"])  # `bounds`' margins on the true depths
     test_idx = [i for i in range(len(names)) if i % HOLDOUT_EVERY == 0]
     train_idx = [i for i in range(len(names)) if i % HOLDOUT_EVERY]
     _, white = (None, float(np.percentile(clean[train_idx[0]] @ raw_to_rgb.T, 97)))
