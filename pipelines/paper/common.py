@@ -74,6 +74,17 @@ def rawtool(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "rawtool", *args, "--quiet"], check=True, env=env, cwd=ROOT)
 
 
+def dark_scene(scene: Path, full: bool, *synth_flags: str) -> None:
+    """The dark preset with true poses through synth → ingest → poses → bounds, unless already
+    there; reduced to 24 views of 160×120 unless `full` (Figs. 5 and 6)."""
+    if (scene / "bounds" / "manifest.json").is_file():
+        return
+    size = [] if full else ["--views", "24", "--width", "160", "--height", "120"]
+    rawtool("synth", str(scene), "--preset", "dark", "--true-poses", "--force", *synth_flags, *size)
+    for stage in ("ingest", "poses", "bounds"):
+        rawtool(stage, str(scene))
+
+
 def read_metrics(path: Path) -> list[dict]:
     """A training run's metrics.csv as dicts of floats (empty cells: None)."""
     with open(path) as fh:

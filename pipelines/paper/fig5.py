@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from pipelines.paper.common import machine, panel_png, rawtool, render_heldout, results_dir, write_table
+from pipelines.paper.common import dark_scene, machine, panel_png, rawtool, render_heldout, results_dir, write_table
 
 RUNS = (
     ("LDR NeRF on camera JPEGs", "train_ldr", ["--mode", "ldr", "--ldr-source", "jpeg"]),
@@ -40,11 +40,7 @@ def main(argv: list[str]) -> int:
     out = results_dir("fig5")
     scene = out / "scene"
     t0 = time.perf_counter()
-    if not (scene / "bounds" / "manifest.json").is_file():
-        size = [] if args.full else ["--views", "24", "--width", "160", "--height", "120"]
-        rawtool("synth", str(scene), "--preset", "dark", "--true-poses", "--force", *size)
-        for stage in ("ingest", "poses", "bounds"):
-            rawtool(stage, str(scene))
+    dark_scene(scene, args.full)
     rows, renders = [], {}
     for label, stage, flags in RUNS:
         rawtool("train", str(scene), "--steps", str(steps), "--time-budget", "0", *flags)

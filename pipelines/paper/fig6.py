@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from pipelines.paper.common import machine, panel_png, rawtool, render_heldout, results_dir, write_table
+from pipelines.paper.common import dark_scene, machine, panel_png, rawtool, render_heldout, results_dir, write_table
 
 HOT_PIXELS = 200
 
@@ -55,13 +55,7 @@ def main(argv: list[str]) -> int:
     out = results_dir("fig6")
     scene = out / "scene"
     t0 = time.perf_counter()
-    if not (scene / "bounds" / "manifest.json").is_file():
-        size = [] if args.full else ["--views", "24", "--width", "160", "--height", "120"]
-        rawtool(
-            "synth", str(scene), "--preset", "dark", "--true-poses", "--force", "--hot-pixels", str(HOT_PIXELS), *size
-        )
-        for stage in ("ingest", "poses", "bounds"):
-            rawtool(stage, str(scene))
+    dark_scene(scene, args.full, "--hot-pixels", str(HOT_PIXELS))
     tiles, rows = {}, []
     # demosaicked first, so that the scene's train/ ends with the Bayer-masked run (defocus-figure reuses it)
     for label, flags in (("demosaicked, all 3 channels", ["--demosaic"]), ("Bayer mask (§6.2)", [])):

@@ -159,18 +159,14 @@ def train_one(
 
     from nerf import trainer
     from nerf.config import TrainConfig
-    from nerf.rays import Cameras, contracted_space_for, ndc_space_for
+    from nerf.rays import Cameras
     from nerf.views import render_view
-    from rawtool.geometry import focus_point
     from rawtool.raw.align import psnr
+    from rawtool.stages.train import training_space
 
     sel = torch.tensor(train_idx)
     train_cams = Cameras(cams.c2w[sel], cams.intrinsics[sel], cams.distortion[sel], cams.width, cams.height)
-    layout, near, far = bounds
-    if layout == "360":  # the hemisphere: between the bounds, centred on the focus point, as `rawtool train`
-        space = contracted_space_for(train_cams, near, far, focus_point(train_cams.c2w.numpy()))
-    else:
-        space = ndc_space_for(train_cams, near, far)
+    space = training_space(train_cams, *bounds)  # as `rawtool train` builds it
     raw = method == "RawNeRF"
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)

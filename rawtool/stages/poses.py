@@ -170,12 +170,17 @@ def _say(progress: bool, line: str) -> None:
 
 def _check_images(files: list[Path]) -> tuple[int, int]:
     """Every image decodes and all share one size (one camera); returns (width, height)."""
-    sizes = {f: colmap.decoded_size(f) for f in files}
-    first = files[0]
+    return _one_size({f: colmap.decoded_size(f) for f in files})
+
+
+def _one_size(sizes: dict, how: str = "") -> tuple[int, int]:
+    """The one (width, height) of `sizes` (file → size, `how` says in which orientation); a
+    one-line error naming the first file of another size."""
+    first = next(iter(sizes))
     for f, size in sizes.items():
         if size != sizes[first]:
             raise RawtoolError(
-                f"{f}: size {size[0]}×{size[1]} differs from {first.name} "
+                f"{f}: size {size[0]}×{size[1]}{how} differs from {first.name} "
                 f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
             )
     return sizes[first]
@@ -210,13 +215,7 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
             )
         turns[f.name] = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
         sizes[f] = (w, h)
-    first = files[0]
-    for f, size in sizes.items():
-        if size != sizes[first]:
-            raise RawtoolError(
-                f"{f}: size {size[0]}×{size[1]} (in its raw frame's orientation) differs from {first.name} "
-                f"({sizes[first][0]}×{sizes[first][1]}); one shared camera needs one image size"
-            )
+    _one_size(sizes, " (in its raw frame's orientation)")
     return turns
 
 

@@ -381,15 +381,25 @@ class Prepared:
     left_out: str | None  # the warning naming posed images without raw frames and the reverse
 
 
+def training_space(cameras, layout: str, near: float, far: float):
+    """The ray space of a layout (`bounds`' decision): NDC of the average pose for "forward",
+    else the contracted space between the bounds, centred on the cameras' focus point as
+    `bounds` normalises 360° scenes."""
+    from nerf.rays import contracted_space_for, ndc_space_for
+    from rawtool.geometry import focus_point
+
+    if layout == "forward":
+        return ndc_space_for(cameras, near, far)
+    return contracted_space_for(cameras, near, far, focus_point(cameras.c2w.numpy()))
+
+
 def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     """The training data, space, configuration and held-out scoring of a run on the scene."""
     import torch
 
     from nerf import trainer
     from nerf.losses import training_mask
-    from nerf.rays import contracted_space_for, ndc_space_for
     from nerf.views import render_view, resize_cameras
-    from rawtool.geometry import focus_point
     from rawtool.raw.align import aligned_srgb, psnr, ssim
     from rawtool.raw.cfa import bin_bayer, demosaic_bilinear
     from rawtool.raw.tonemap import linear_rgb, tonemap
@@ -423,10 +433,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
             srgb.append(image)
         targets = torch.stack(srgb)
 
-    if views.layout == "forward":
-        space = ndc_space_for(cameras, views.near, views.far)
-    else:  # centred on the cameras' focus point, as `bounds` normalises 360° scenes
-        space = contracted_space_for(cameras, views.near, views.far, focus_point(cameras.c2w.numpy()))
+    space = training_space(cameras, views.layout, views.near, views.far)
     sel = torch.tensor(train_idx)
     f = opts.downscale
     if f > 1 and (linear or not raw_mode or opts.demosaic):
