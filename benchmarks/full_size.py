@@ -12,7 +12,10 @@ RSS ≤ 6 GiB in every stage, a 12 MP view rendered in ≤ 3 minutes, train's fi
 30 s of launch.
 
     python benchmarks/full_size.py [--photos DIR] [--views N] [--budget 120] [--root DIR]
-                                   [--max-image-size 1600] [--threads N]
+                                   [--max-image-size 1600] [--threads N] [--stages train,render]
+
+`--stages` runs only those stages on the scene `--root` already holds (e.g. `train,render` to
+measure those two again after a change), and checks the goals of the stages it ran.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import time
 from pathlib import Path
 
 GIB = 1 << 30
+STAGES = ("synth", "ingest", "poses", "bounds", "train", "render")
 DEFAULT_PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "monstree"
 
 
@@ -65,7 +69,13 @@ def main() -> None:
     ap.add_argument("--max-image-size", type=int, default=1600, help="poses --max-image-size.")
     ap.add_argument("--threads", type=int, default=None, help="OMP/torch threads (default: all CPUs).")
     ap.add_argument("--root", type=Path, default=None, help="Keep the scene here (default: a temp folder).")
+    ap.add_argument("--stages", default=",".join(STAGES), help="Run only these stages (of a --root scene).")
     args = ap.parse_args()
+    stages = args.stages.split(",")
+    if set(stages) - set(STAGES):
+        raise SystemExit(f"--stages: choose among {', '.join(STAGES)}")
+    if stages != list(STAGES) and not args.root:
+        raise SystemExit("--stages: needs --root, the scene whose other stages ran")
     if not args.photos.is_dir():
         raise SystemExit(f"{args.photos}: no such folder (../shared/data is beside the repository in dev sessions)")
     env = dict(os.environ)
@@ -85,18 +95,21 @@ def main() -> None:
             ("train", ["train", s, "--time-budget", str(args.budget)], ("train",)),
         ]
         for name, argv, folders in steps:
+            if name not in stages:
+                continue
             watch = scene / ".train.partial" / "metrics.csv" if name == "train" else None
             r = run_stage(argv, env, watch)
             r.update(stage=name, bytes=folder_bytes(*(scene / f for f in folders)))
             rows.append(r)
             print(f"{name}: {r['wall_s']:.1f} s, peak RSS {r['peak_rss'] / GIB:.2f} GiB", file=sys.stderr, flush=True)
-        held_out = json.loads((scene / "train" / "manifest.json").read_text())["output"]["holdout"][0]
-        r = run_stage(["render", s, "--view", held_out], env)
-        r.update(stage="render", bytes=folder_bytes(scene / "render"))
-        render = json.loads((scene / "render" / "manifest.json").read_text())
-        r["rays_per_s"] = render["figures"]["rays_per_s"]
-        r["render_s"] = render["timings"]["render_s"]
-        rows.append(r)
+        if "render" in stages:
+            held_out = json.loads((scene / "train" / "manifest.json").read_text())["output"]["holdout"][0]
+            r = run_stage(["render", s, "--view", held_out], env)
+            r.update(stage="render", bytes=folder_bytes(scene / "render"))
+            render = json.loads((scene / "render" / "manifest.json").read_text())
+            r["rays_per_s"] = render["figures"]["rays_per_s"]
+            r["render_s"] = render["timings"]["render_s"]
+            rows.append(r)
         train = json.loads((scene / "train" / "manifest.json").read_text())
         ingest = json.loads((scene / "ingest" / "manifest.json").read_text())["figures"]
         poses = json.loads((scene / "poses" / "manifest.json").read_text())["figures"]
@@ -118,11 +131,12 @@ def main() -> None:
             notes = f"one {ingest['width']}×{ingest['height']} view: {r['render_s']:.1f} s, {r['rays_per_s']:,} rays/s"
         print(f"{r['stage']:8s} {r['wall_s']:8.1f} {r['peak_rss'] / GIB:13.2f} {r['bytes'] / (1 << 20):12.1f}  {notes}")
     peak = max(r["peak_rss"] for r in rows)
-    rendered = rows[-1]["render_s"]
-    first = next(r["first_step_s"] for r in rows if r["stage"] == "train")
+    rendered = next((r["render_s"] for r in rows if r["stage"] == "render"), None)
+    first = next((r["first_step_s"] for r in rows if r["stage"] == "train"), None)
     print("\ngoals:")
-    print(f"  peak RSS ≤ 6 GiB in every stage: {peak / GIB:.2f} GiB, {'met' if peak <= 6 * GIB else 'NOT met'}")
-    print(f"  12 MP view in ≤ 180 s: {rendered:.1f} s, {'met' if rendered <= 180 else 'NOT met'}")
+    print(f"  peak RSS ≤ 6 GiB in every stage run: {peak / GIB:.2f} GiB, {'met' if peak <= 6 * GIB else 'NOT met'}")
+    if rendered is not None:
+        print(f"  12 MP view in ≤ 180 s: {rendered:.1f} s, {'met' if rendered <= 180 else 'NOT met'}")
     if first is not None:
         print(f"  train's first step ≤ 30 s after launch: {first:.1f} s, {'met' if first <= 30 else 'NOT met'}")
 

@@ -1,9 +1,11 @@
 """The training loop: random ray batches, Adam with a log-linear schedule, clipping, a NaN guard,
 coarse-to-fine growth, occupancy updates, atomic checkpoints, resume, and `metrics.csv`.
 
-Conventions: `TrainData` holds the training images only. `targets` are normalised raw Bayer
+Conventions: `TrainData` holds the training images: `targets` are normalised raw Bayer
 mosaics (N, H, W) with their CFA `pattern` (2×2 channel indices, see `losses`), or RGB images
-(N, H, W, 3) (linear raw RGB, or tonemapped sRGB for the LDR baseline); `mask` (N, H, W) or
+(N, H, W, 3) (linear raw RGB, or tonemapped sRGB for the LDR baseline), camera i's image row i,
+or row `rows[i]` when `rows` is given (targets then a larger array read in place, such as a
+memory-mapped burst that holds the held-out frames too); `mask` (N, H, W), per camera, or
 (H, W) bool marks trainable pixels (border and saturation, `losses.training_mask`). Exposure
 per image: `ratio` = t_i / t_max and `shutter` = index of its shutter speed among the
 distinct ones (`exposure`); both None for LDR targets.
@@ -74,6 +76,14 @@ class TrainData:
     pattern: tuple | None = None
     ratio: torch.Tensor | None = None
     shutter: torch.Tensor | None = None
+    rows: torch.Tensor | None = None  # targets' row of each camera's image (None: camera i's is row i)
+
+    def pixels(self, flat: torch.Tensor) -> torch.Tensor:
+        """Flat (camera, pixel) indices → indices of the pixels of `targets` (flattened per pixel)."""
+        if self.rows is None:
+            return flat
+        hw = self.cameras.height * self.cameras.width
+        return self.rows[flat // hw] * hw + flat % hw
 
     @property
     def n_shutters(self) -> int:
@@ -227,14 +237,15 @@ def build_model(
 
 def mean_level(data: TrainData, samples: int = 65536, generator=None) -> float:
     """The mean target value at the reference exposure (target / ratio) over random pixels."""
-    flat = torch.randint(
-        0, data.targets.shape[0] * data.cameras.height * data.cameras.width, (samples,), generator=generator
-    )
-    values = data.targets.reshape(len(data.targets), -1)
-    image, pixel = flat // values.shape[1], flat % values.shape[1]
-    level = data.targets.reshape(-1, 3)[flat].float().mean(-1) if data.targets.dim() == 4 else values[image, pixel]
+    hw = data.cameras.height * data.cameras.width
+    flat = torch.randint(0, len(data.cameras) * hw, (samples,), generator=generator)
+    pixels = data.pixels(flat)
+    if data.targets.dim() == 4:
+        level = data.targets.reshape(-1, 3)[pixels].float().mean(-1)
+    else:
+        level = data.targets.reshape(-1)[pixels]
     if data.ratio is not None:
-        level = level / data.ratio[image]
+        level = level / data.ratio[flat // hw]
     return float(level.float().mean())
 
 
@@ -278,12 +289,13 @@ def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, i
     flat = chosen[rank * n // world : (rank + 1) * n // world]
     image, u, v = pixel_centres(cams, flat)
     origins, dirs = pixel_rays(cams, image, u, v)
+    pixels = data.pixels(flat)
     if data.targets.dim() == 3:
-        value = data.targets.reshape(-1)[flat].float()
+        value = data.targets.reshape(-1)[pixels].float()
         channel_mask = losses.bayer_one_hot(data.pattern, v.long(), u.long())
         target = value[:, None] * channel_mask
     else:
-        target = data.targets.reshape(-1, 3)[flat].float()
+        target = data.targets.reshape(-1, 3)[pixels].float()
         channel_mask = torch.ones_like(target)
     ratio = None if data.ratio is None else data.ratio[image].float()
     shutter = None if data.shutter is None else data.shutter[image].long()

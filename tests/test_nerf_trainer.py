@@ -175,7 +175,8 @@ class Payload:
 
 def test_nan_targets_are_skipped_and_counted(small_scene, tmp_path, optimiser):
     targets = small_scene.data.targets.clone()
-    targets[0] = float("nan")  # every batch draws from image 0
+    rows = small_scene.data.rows
+    targets[0 if rows is None else int(rows[0])] = float("nan")  # camera 0's image: every batch draws from it
     data = replace(small_scene.data, targets=targets)
     result = train(data, small_scene.space, replace(SMALL, steps=10), tmp_path)
     assert result.skipped_steps == 10

@@ -96,6 +96,32 @@ def test_interrupted_training_resumes(posed, tmp_path):
     assert not (posed.root / ".train.partial").exists()
 
 
+def test_raw_training_reads_the_ingested_burst_in_place(posed):
+    """Raw mode samples its targets from the memory-mapped ingest/bayer.npy itself (the tensor's
+    memory lies in the file's mapping: a 12 MP burst is not copied) through `TrainData.rows`, the
+    training views' rows, and draws the same rays and targets as from a stack of those frames."""
+    from dataclasses import replace
+
+    import numpy as np
+    import torch
+
+    from nerf.trainer import mean_level, sample_batch
+    from rawtool.stages.views import load_views
+
+    p = train.prepare(posed, train.TrainOptions(eval_views=1))
+    views = load_views(posed)
+    assert p.data.rows.tolist() == [views.frames[i]["index"] for i in p.train] and len(p.test) == 2
+    path = str(posed.artifact("ingest", "bayer").resolve())
+    maps = [line.split() for line in Path("/proc/self/maps").read_text().splitlines() if line.endswith(path)]
+    spans = [[int(a, 16) for a in m[0].split("-")] for m in maps]
+    assert any(lo <= p.data.targets.data_ptr() < hi for lo, hi in spans), "targets are not the file's mapping"
+    stacked = replace(p.data, targets=torch.from_numpy(np.stack([views.noisy(i) for i in p.train])), rows=None)
+    for a, b in zip(*(sample_batch(d, 4096, torch.Generator().manual_seed(5), "cpu") for d in (p.data, stacked))):
+        assert a is None and b is None or torch.equal(a, b)
+    levels = [mean_level(d, generator=torch.Generator().manual_seed(2)) for d in (p.data, stacked)]
+    assert levels[0] == levels[1] > 0
+
+
 def test_train_downscale_bins_the_training_frames(tmp_path):
     """`train --downscale 2`: the training targets are the ingested frames binned (Bayer blocks,
     `bin_bayer`), the cameras' intrinsics halved, and the SNR the field is sized by is that of
@@ -114,7 +140,8 @@ def test_train_downscale_bins_the_training_frames(tmp_path):
         32,
         24,
     )
-    np.testing.assert_allclose(half.data.targets[0].numpy(), bin_bayer(full.data.targets[0].numpy(), 2)[0])
+    first = full.data.targets[full.data.rows[0]].numpy()  # the first training view's frame, read in place
+    np.testing.assert_allclose(half.data.targets[0].numpy(), bin_bayer(first, 2)[0])
     np.testing.assert_allclose(
         half.data.cameras.intrinsics.numpy(), full.data.cameras.intrinsics.numpy() / 2, rtol=1e-6
     )

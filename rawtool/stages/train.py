@@ -226,14 +226,14 @@ def camera_jpeg(scene: Scene, name: str, width: int, height: int) -> np.ndarray:
     return rgb.astype(np.float32)
 
 
-def signal_to_noise(frames, noise_profile) -> float | None:
-    """Mean signal over its noise σ, x̄ / √(shot·x̄ + read), from the scene's (shot, read)
-    (`IngestOutput.noise_profile`: the DNG NoiseProfile, or the estimate from the data); None
-    without one."""
+def signal_to_noise(level: float, noise_profile) -> float | None:
+    """The mean signal x̄ (`level`) over its noise σ, x̄ / √(shot·x̄ + read), from the scene's
+    (shot, read) (`IngestOutput.noise_profile`: the DNG NoiseProfile, or the estimate from the
+    data); None without one."""
     if not noise_profile:
         return None
     shot, read = float(noise_profile[0]), float(noise_profile[1])
-    mean = max(float(frames.float().mean()), 0.0)
+    mean = max(float(level), 0.0)
     return mean / max(math.sqrt(shot * mean + read), 1e-12)
 
 
@@ -401,7 +401,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     from nerf.losses import training_mask
     from nerf.views import render_view, resize_cameras
     from rawtool.raw.align import aligned_srgb, psnr, ssim
-    from rawtool.raw.cfa import bin_bayer, demosaic_bilinear
+    from rawtool.raw.cfa import bin_bayer, demosaic_bilinear, demosaic_bilinear_array
     from rawtool.raw.tonemap import linear_rgb, tonemap
     from rawtool.stages.ingest import IngestOutput
     from rawtool.stages.views import ground_truth, load_views, split
@@ -411,50 +411,60 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     train_idx, test_idx = split(names, opts.holdout_every, list(opts.holdout))
     linear = pattern is None
     h, w = views.bayer.shape[1:3]
-    stack = torch.from_numpy(np.stack([views.noisy(i) for i in range(len(names))]))
-    sat = torch.from_numpy(np.stack([np.asarray(views.saturated[f["index"]]) for f in frame]))
-    if linear:
-        sat = sat.any(-1)
+    rows = [frame[i]["index"] for i in train_idx]  # the training views' rows of the ingested arrays
+
+    def saturated(row: int) -> np.ndarray:  # one frame's (H, W) saturation mask
+        s = np.asarray(views.saturated[row])
+        return s.any(-1) if linear else s
+
     ratio, shutter, raw_to_rgb = views.ratio, views.shutter, views.raw_to_rgb
     raw_mode, multi = opts.mode == "raw", views.multi_exposure
-
-    if raw_mode and opts.demosaic and not linear:
-        targets = torch.stack([demosaic_bilinear(f, pattern) for f in stack])
-    elif raw_mode:
-        targets = stack
-    elif opts.ldr_source == "jpeg":
-        targets = torch.from_numpy(np.stack([camera_jpeg(scene, names[i], w, h) for i in range(len(names))]))
-    else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
-        white, srgb = None, []
-        for f, img in zip(frame, stack):
-            image, white = tonemap(
-                linear_rgb(img, pattern, np.asarray(f["raw_to_rgb"])) / f["exposure_ratio"], exposure=white
-            )
-            srgb.append(image)
-        targets = torch.stack(srgb)
-
-    space = training_space(cameras, views.layout, views.near, views.far)
-    sel = torch.tensor(train_idx)
     f = opts.downscale
     if f > 1 and (linear or not raw_mode or opts.demosaic):
         raise RawtoolError(f"--downscale {f}: Bayer-block binning needs CFA data, --mode raw and no --demosaic")
-    train_targets, train_sat, tw, th = targets[sel], sat[sel], w, h
-    if f > 1:  # each 2f×2f block one CFA tile (`bin_bayer`); the cameras cover the blocks binned
-        pairs = [bin_bayer(t.numpy(), f, s.numpy()) for t, s in zip(train_targets, train_sat)]
-        train_targets = torch.from_numpy(np.stack([b for b, _ in pairs]))
-        train_sat = torch.from_numpy(np.stack([s for _, s in pairs]))
-        th, tw = train_targets.shape[1:3]
+
+    # The training targets. Raw frames as ingested are read in place from the memory-mapped burst
+    # (`TrainData.rows`: a 12 MP burst is not copied); the other modes build arrays of the training
+    # views only. Copy-on-write, so that torch gets a writable array while the file is never written.
+    target_rows, train_sat, tw, th = None, None, w, h
+    if raw_mode and f == 1 and not (opts.demosaic and not linear):
+        targets = torch.from_numpy(np.load(scene.artifact("ingest", "bayer"), mmap_mode="c"))
+        target_rows = torch.tensor(rows)
+    elif raw_mode and f == 1:  # --demosaic
+        targets = torch.stack([demosaic_bilinear(torch.from_numpy(views.noisy(i)), pattern) for i in train_idx])
+    elif raw_mode:  # each 2f×2f block one CFA tile (`bin_bayer`); the cameras cover the blocks binned
+        pairs = [bin_bayer(views.noisy(i), f, saturated(r)) for i, r in zip(train_idx, rows)]
+        targets = torch.from_numpy(np.stack([b for b, _ in pairs]))
+        train_sat = np.stack([s for _, s in pairs])
+        th, tw = targets.shape[1:3]
+    elif opts.ldr_source == "jpeg":
+        targets = torch.from_numpy(np.stack([camera_jpeg(scene, names[i], w, h) for i in train_idx]))
+    else:  # the LDR baseline: the postprocessed sRGB images, all at the reference frame's exposure
+        white, srgb = None, []
+        for i in train_idx:
+            image, white = tonemap(
+                linear_rgb(views.noisy(i), pattern, np.asarray(frame[i]["raw_to_rgb"])) / frame[i]["exposure_ratio"],
+                exposure=white,
+            )
+            srgb.append(image)
+        targets = torch.stack(srgb)
+    if train_sat is None and any(saturated(r).any() for r in rows):
+        train_sat = np.stack([saturated(r) for r in rows])
+
+    space = training_space(cameras, views.layout, views.near, views.far)
+    sel = torch.tensor(train_idx)
     train_cams = resize_cameras(
         type(cameras)(cameras.c2w[sel], cameras.intrinsics[sel], cameras.distortion[sel], tw * f, th * f), tw, th
     )
-    mask = training_mask(th, tw, opts.border, train_sat if bool(train_sat.any()) else None)
+    mask = training_mask(th, tw, opts.border, train_sat if train_sat is not None and train_sat.any() else None)
     data = trainer.TrainData(
         cameras=train_cams,
-        targets=train_targets,
+        targets=targets,
         mask=mask,
         pattern=pattern if (raw_mode and not linear and not opts.demosaic) else None,
         ratio=ratio[sel] if multi and raw_mode else None,
         shutter=shutter[sel] if multi and raw_mode else None,
+        rows=target_rows,
     )
 
     # Held-out views are scored during training at 1/k size (k×k block means of the references,
@@ -467,7 +477,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
     has_truth = all(t is not None for t in truths.values())
     truths = {i: None if t is None else block_mean(t[..., :3], k) for i, t in truths.items()}
     noisy_rgb = {
-        i: block_mean((stack[i] if linear else demosaic_bilinear(stack[i], pattern)).numpy(), k) for i in truths
+        i: block_mean(views.noisy(i) if linear else demosaic_bilinear_array(views.noisy(i), pattern), k) for i in truths
     }
 
     def evaluate(model) -> dict:
@@ -496,7 +506,8 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
             "(a DNG NoiseProfile or ingest's estimate) and ingest found none; choose another --loss"
         )
     profile = ingested.noise_profile and [v / f**2 for v in ingested.noise_profile]  # binning: noise ÷ F²
-    snr = signal_to_noise(train_targets if f > 1 else stack[train_idx], profile)
+    level = float(targets.mean()) if f > 1 else np.mean([views.bayer[r].mean(dtype=np.float64) for r in rows])
+    snr = signal_to_noise(level, profile)
     noisy = [psnr(*aligned_srgb(noisy_rgb[i], t, raw_to_rgb)) for i, t in truths.items() if t is not None]
     return Prepared(
         data,
@@ -508,7 +519,7 @@ def prepare(scene: Scene, opts: TrainOptions) -> Prepared:
         test_idx,
         snr,
         ingested.noise_model,
-        int(sat.sum()),
+        sum(int(np.count_nonzero(saturated(fr["index"]))) for fr in frame),
         linear,
         multi,
         views.layout,
