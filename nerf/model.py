@@ -120,7 +120,7 @@ class RadianceModel(torch.nn.Module):
         step = self.space.nominal_length(self.n_samples)
         return self.occupancy.update(self.field.density, step, generator)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def render_chunks(self, origins, dirs, ratio=None, shutter=None, chunk: int = 8192) -> dict:
         """Render many rays without gradients, `chunk` at a time (moved to the model's
         device): dict of rgb (B, 3), opacity (B,), depth (B,) in u, on that device."""

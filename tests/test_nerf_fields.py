@@ -17,6 +17,8 @@ from nerf.fields.interp import (
     resample_volume,
     splat,
     splat_eager,
+    trilinear,
+    trilinear_eager,
     volume_lookup,
 )
 
@@ -70,6 +72,24 @@ def test_compiled_splat_equals_eager():
     torch.testing.assert_close(
         splat(grad, weight, index, 77), splat_eager(grad, weight, index, 77), rtol=1e-5, atol=1e-5
     )
+
+
+def test_fused_trilinear_equals_the_csr_lookup():
+    """`trilinear` (compiled and eager), used without gradients, against `interpolate` of
+    `volume_lookup`, points outside the cube (clamped) included; the grid field picks it in
+    inference mode only."""
+    torch.manual_seed(4)
+    res = (5, 7, 4)
+    for channels in (1, 3):
+        table = torch.randn(math.prod(res), channels)
+        p = torch.rand(2000, 3) * 2.4 - 1.2
+        expected = interpolate(table, *volume_lookup(p, res))
+        torch.testing.assert_close(trilinear_eager(table, p, *res), expected, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(trilinear(table, p, *res), expected, rtol=1e-6, atol=1e-6)
+    grid = make_encoder("grid", res, 3)
+    with torch.inference_mode():
+        fused = grid(p)
+    torch.testing.assert_close(fused, grid(p).detach(), rtol=1e-6, atol=1e-6)
 
 
 def test_resampling_is_exact_for_linear_functions():

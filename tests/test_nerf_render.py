@@ -101,3 +101,35 @@ def test_opacity_clamp_is_exact():
     tau = torch.tensor([[TAU_MAX * 10]])
     w = compositing_weights(tau, torch.ones(1, 1))
     assert float(w) == 1.0
+
+
+def test_inference_renders_what_the_training_forward_renders():
+    """`render_chunks` (inference mode: the fused `trilinear` lookups, one density pass) against
+    `render_rays` on the same rays: to float rounding with gradients off (the CSR lookups), and
+    with gradients on (the training forward, whose second density pass skips the samples light
+    reaches with transmittance < TRANSMITTANCE_THRESHOLD, judged at the coarse samples) to a few
+    times that threshold. A 360° model with
+    importance samples, occupancy culling, opaque and empty regions."""
+    from nerf.fields import make_field
+    from nerf.model import TRANSMITTANCE_THRESHOLD, RadianceModel
+    from nerf.rays import ContractedSpace
+    from nerf.sampling import OccupancyGrid
+
+    g = torch.Generator().manual_seed(4)
+    field = make_field((24, 20, 16), density="grid", colour="grid", colour_components=3, generator=g)
+    with torch.no_grad():
+        field.density_encoder.table.copy_(8 * torch.randn(field.density_encoder.table.shape, generator=g) - 6)
+    space = ContractedSpace(torch.zeros(3), 1.0, 0.2, 50.0)
+    model = RadianceModel(space, field, OccupancyGrid((16, 16, 16)), None, 48, 16)
+    assert model.update_occupancy(g) < 0.9  # culling on
+    origins = 0.3 * torch.randn(3000, 3, generator=g)
+    dirs = torch.randn(3000, 3, generator=g)
+    out = model.render_chunks(origins, dirs, chunk=1024)
+    with torch.no_grad():
+        eager = model.render_rays(origins, dirs)
+    forward = model.render_rays(origins, dirs)
+    assert forward.rgb.requires_grad and 0.1 < float((out["opacity"] > 0.99).float().mean()) < 0.9
+    for key in ("rgb", "opacity", "depth"):
+        torch.testing.assert_close(out[key], getattr(eager, key), rtol=1e-5, atol=1e-6)
+        tol = 3 * TRANSMITTANCE_THRESHOLD * float(out[key].abs().max()) + 1e-6
+        torch.testing.assert_close(out[key], getattr(forward, key).detach(), rtol=0, atol=tol)

@@ -6,7 +6,7 @@ the table is (X·Y·Z, C) in `interp`'s volume layout; features (N, C).
 
 import torch
 
-from nerf.fields.interp import interpolate, resample_volume, volume_lookup
+from nerf.fields.interp import interpolate, resample_volume, trilinear, volume_lookup
 
 
 class GridFeatures(torch.nn.Module):
@@ -21,6 +21,8 @@ class GridFeatures(torch.nn.Module):
         return self.table.shape[1]
 
     def forward(self, points):
+        if torch.is_inference_mode_enabled():  # rendering: no gradient, one fused loop
+            return trilinear(self.table, points, *self.resolution)
         index, weight = volume_lookup(points, self.resolution)
         return interpolate(self.table, index, weight)
 

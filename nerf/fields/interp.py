@@ -12,12 +12,17 @@ Gradients flow to the table only (not to the coordinates): a NeRF field's inputs
 sample positions, which are not optimised.
 
 On CPU, the forward pass is one CSR sparse × dense product (MKL) and the backward pass the
-transposed product as a multiply-scatter loop compiled by TorchInductor (`splat`). Measured
+transposed product as a multiply-scatter loop compiled by TorchInductor (`splat`); lookups
+without gradients (rendering, under `torch.inference_mode`) in volumes go through `trilinear`,
+the eight gathers and weights fused into one compiled loop. Measured
 on this project's 2-core Xeon (torch 2.13, one thread): 600k lookups of 4 × 16 channels
 scatter in 33 ms compiled against 427 ms eager (`index_add_` of the weighted gradient); the
 CSR forward takes 14 ms for 300k × 4 × 8 where `index_select` and a weighted sum take 107 ms
 for 131k × 4 × 48, and `grid_sample` (forward + backward, 6 lookups of 48 channels) ran at
-36k points/s. On CUDA, a gather and `index_add_`.
+36k points/s; 786k lookups without gradients in a (128, 128, 128) 1-channel volume take
+20 ms in `trilinear` against 257 ms for `volume_lookup` and the CSR product (107 against 249 ms
+in a (256, 256, 256) 3-channel one, where the gathers miss the cache), the same values to the
+bit. On CUDA, a gather and `index_add_`.
 """
 
 import os
@@ -142,6 +147,21 @@ def volume_lookup(points, resolution):
                 index.append(((i + di) * ny + (j + dj)) * nz + (k + dk))
                 weight.append(wi * wj * wk)
     return torch.stack(index, -1), torch.stack(weight, -1)
+
+
+def trilinear_eager(table, points, nx: int, ny: int, nz: int):
+    """`interpolate(table, *volume_lookup(points, (nx, ny, nz)))` without the (N, 8) index and
+    weight tensors: the same sum, vertex by vertex (no gradient to the table)."""
+    (i, fi), (j, fj), (k, fk) = (axis_weights(points[:, a], n) for a, n in enumerate((nx, ny, nz)))
+    out = torch.zeros(len(points), table.shape[1], dtype=table.dtype, device=table.device)
+    for di, wi in ((0, 1 - fi), (1, fi)):
+        for dj, wj in ((0, 1 - fj), (1, fj)):
+            for dk, wk in ((0, 1 - fk), (1, fk)):
+                out = out + table[((i + di) * ny + (j + dj)) * nz + (k + dk)] * (wi * wj * wk)[:, None]
+    return out
+
+
+trilinear = CpuCompiled(trilinear_eager)
 
 
 def resample_plane(table, shape, new_shape):
