@@ -11,6 +11,7 @@ import math
 import torch
 
 from nerf.exposure import ExposureCorrection, expose
+from nerf.fields.interp import CpuCompiled
 from nerf.render import Rendered, composite, compositing_weights, log_transmittance, optical_thickness
 from nerf.sampling import OccupancyGrid, importance_cuts, pack, split_at, subdivide
 
@@ -18,6 +19,19 @@ from nerf.sampling import OccupancyGrid, importance_cuts, pack, split_at, subdiv
 COLOUR_WEIGHT_THRESHOLD = 1e-4
 # Samples that light reaches with less than this transmittance get no gradient pass.
 TRANSMITTANCE_THRESHOLD = 1e-4
+
+
+def midpoint_samples_eager(origins, dirs, ray_id, u_start, u_end, space, field):
+    """Flat samples at the midpoints of the intervals [u_start, u_end] (N,) on prepared rays
+    `ray_id` (N,): their field points (N, 3), density σ (N,) and lengths Δ (N,)."""
+    rays = (origins[ray_id], dirs[ray_id])
+    u0, u1 = u_start[:, None], u_end[:, None]
+    points = space.points(rays, 0.5 * (u0 + u1))[:, 0]
+    return points, field.density(points), space.lengths(rays, u0, u1)[:, 0]
+
+
+# Rendering's fine pass in one compiled loop (gathers, points, the density lookup, lengths).
+midpoint_samples = CpuCompiled(midpoint_samples_eager)
 
 
 class RadianceModel(torch.nn.Module):
@@ -109,6 +123,24 @@ class RadianceModel(torch.nn.Module):
             out.rgb = expose(out.rgb, ratio, shutter, self.exposure)
         return out
 
+    def infer_rays(self, origins, dirs, ratio=None, shutter=None) -> Rendered:
+        """`render_rays` without gradients at the intervals' midpoints, for rendering (under
+        `torch.inference_mode`): the same samples, one density pass, its gathers and lookups
+        fused (`midpoint_samples`); equal to `render_rays` to float rounding."""
+        rays = self.space.prepare(origins, dirs)
+        u_start, u_end, valid, _ = self.fine_samples(rays, len(origins), origins.device)
+        ray_id = torch.nonzero(valid)[:, 0]
+        points, sigma, delta = midpoint_samples(*rays, ray_id, u_start[valid], u_end[valid], self.space, self.field)
+        sigma, delta = self.padded(sigma, valid), self.padded(delta, valid)
+        w = compositing_weights(sigma, delta)
+        needs_colour = w[valid] > COLOUR_WEIGHT_THRESHOLD
+        colour = self.field.colour(points[needs_colour], dirs[ray_id[needs_colour]])
+        rgb = torch.zeros(len(points), 3, device=origins.device).masked_scatter(needs_colour[:, None], colour)
+        out = composite(w, self.padded(rgb, valid), u_start, u_end, sigma, delta)
+        if ratio is not None:
+            out.rgb = expose(out.rgb, ratio, shutter, self.exposure)
+        return out
+
     @staticmethod
     def padded(x, valid):
         """Flat per-sample values (N, …) laid out as (B, K, …) by `valid` (B, K), zeros elsewhere."""
@@ -129,7 +161,7 @@ class RadianceModel(torch.nn.Module):
         move = lambda x: None if x is None else x.to(device)  # noqa: E731
         for i in range(0, len(origins), chunk):
             sl = slice(i, i + chunk)
-            out = self.render_rays(
+            out = self.infer_rays(
                 move(origins[sl]),
                 move(dirs[sl]),
                 move(None if ratio is None else ratio[sl]),
