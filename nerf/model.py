@@ -21,16 +21,21 @@ COLOUR_WEIGHT_THRESHOLD = 1e-4
 TRANSMITTANCE_THRESHOLD = 1e-4
 
 
-def midpoint_samples_eager(origins, dirs, ray_id, u_start, u_end, space, field):
-    """Flat samples at the midpoints of the intervals [u_start, u_end] (N,) on prepared rays
-    `ray_id` (N,): their field points (N, 3), density σ (N,) and lengths Δ (N,)."""
-    rays = (origins[ray_id], dirs[ray_id])
-    u0, u1 = u_start[:, None], u_end[:, None]
-    points = space.points(rays, 0.5 * (u0 + u1))[:, 0]
-    return points, field.density(points), space.lengths(rays, u0, u1)[:, 0]
+def midpoint_samples_eager(origins, dirs, u_start, u_end, valid, space, field):
+    """Samples at the midpoints of the intervals [u_start, u_end] (B, K) on prepared rays
+    (B, 3), laid out as the intervals (no gathers): field points (B, K, 3), density σ and
+    lengths Δ (B, K), both 0 where not `valid` (as `RadianceModel.padded` lays them out)."""
+    u0, u1 = u_start[..., None], u_end[..., None]
+    rays = (origins[:, None, :].expand(u_start.shape + (3,)), dirs[:, None, :].expand(u_start.shape + (3,)))
+    rays = (rays[0].reshape(-1, 3), rays[1].reshape(-1, 3))
+    points = space.points(rays, (0.5 * (u0 + u1)).reshape(-1, 1))[:, 0]
+    sigma = field.density(points).reshape(u_start.shape)
+    delta = space.lengths(rays, u0.reshape(-1, 1), u1.reshape(-1, 1))[:, 0].reshape(u_start.shape)
+    zero = torch.zeros((), dtype=sigma.dtype, device=sigma.device)
+    return points.reshape(u_start.shape + (3,)), torch.where(valid, sigma, zero), torch.where(valid, delta, zero)
 
 
-# Rendering's fine pass in one compiled loop (gathers, points, the density lookup, lengths).
+# Rendering's fine pass in one compiled loop (points, the density lookup, lengths).
 midpoint_samples = CpuCompiled(midpoint_samples_eager)
 
 
@@ -125,18 +130,18 @@ class RadianceModel(torch.nn.Module):
 
     def infer_rays(self, origins, dirs, ratio=None, shutter=None) -> Rendered:
         """`render_rays` without gradients at the intervals' midpoints, for rendering (under
-        `torch.inference_mode`): the same samples, one density pass, its gathers and lookups
-        fused (`midpoint_samples`); equal to `render_rays` to float rounding."""
+        `torch.inference_mode`): the same samples, one density pass over the padded (B, K)
+        intervals fused in one loop (`midpoint_samples`: no gathers to flat samples and back);
+        equal to `render_rays` to float rounding."""
         rays = self.space.prepare(origins, dirs)
         u_start, u_end, valid, _ = self.fine_samples(rays, len(origins), origins.device)
-        ray_id = torch.nonzero(valid)[:, 0]
-        points, sigma, delta = midpoint_samples(*rays, ray_id, u_start[valid], u_end[valid], self.space, self.field)
-        sigma, delta = self.padded(sigma, valid), self.padded(delta, valid)
+        points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
-        needs_colour = w[valid] > COLOUR_WEIGHT_THRESHOLD
-        colour = self.field.colour(points[needs_colour], dirs[ray_id[needs_colour]])
-        rgb = torch.zeros(len(points), 3, device=origins.device).masked_scatter(needs_colour[:, None], colour)
-        out = composite(w, self.padded(rgb, valid), u_start, u_end, sigma, delta)
+        needs_colour = w > COLOUR_WEIGHT_THRESHOLD  # never where not valid: σ = Δ = 0 there
+        ray_id = torch.nonzero(needs_colour)[:, 0]
+        colour = self.field.colour(points[needs_colour], dirs[ray_id])
+        rgb = torch.zeros(points.shape, device=origins.device).masked_scatter(needs_colour[..., None], colour)
+        out = composite(w, rgb, u_start, u_end, sigma, delta)
         if ratio is not None:
             out.rgb = expose(out.rgb, ratio, shutter, self.exposure)
         return out
