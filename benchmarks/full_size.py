@@ -40,6 +40,12 @@ def folder_bytes(*paths: Path) -> int:
     return sum(p.stat().st_size for d in paths if d.exists() for p in d.rglob("*") if p.is_file())
 
 
+def figures_of(scene: Path, stage: str) -> dict:
+    """The `figures` of a stage's manifest ({} when the stage has not run)."""
+    path = scene / stage / "manifest.json"
+    return json.loads(path.read_text())["figures"] if path.is_file() else {}
+
+
 def run_stage(args: list[str], env: dict, watch: Path | None = None) -> dict:
     """Run `python -m rawtool ARGS`; wall seconds, peak RSS (bytes) and, with `watch` (a
     metrics.csv being written), the seconds from launch to the first training step."""
@@ -110,17 +116,17 @@ def main() -> None:
             r["rays_per_s"] = render["figures"]["rays_per_s"]
             r["render_s"] = render["timings"]["render_s"]
             rows.append(r)
-        train = json.loads((scene / "train" / "manifest.json").read_text())
-        ingest = json.loads((scene / "ingest" / "manifest.json").read_text())["figures"]
-        poses = json.loads((scene / "poses" / "manifest.json").read_text())["figures"]
+        figures = {k: figures_of(scene, k) for k in ("ingest", "poses", "train")}
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
 
+    ingest, poses, train = figures["ingest"], figures["poses"], figures["train"]
     print(
-        f"\n{ingest['frames']} frames of {ingest['width']}×{ingest['height']}; COLMAP registered "
-        f"{poses['registered']}/{poses['images']}; train: {train['figures']['steps']} steps in "
-        f"{train['figures']['train_seconds']} s; load average {os.getloadavg()[0]:.1f}"
+        (f"\n{ingest['frames']} frames of {ingest['width']}×{ingest['height']}; " if ingest else "\n")
+        + (f"COLMAP registered {poses['registered']}/{poses['images']}; " if poses else "")
+        + (f"train: {train['steps']} steps in {train['train_seconds']} s; " if train else "")
+        + f"load average {os.getloadavg()[0]:.1f}"
     )
     print(f"{'stage':8s} {'wall s':>8s} {'peak RSS GiB':>13s} {'written MiB':>12s}  notes")
     for r in rows:
