@@ -82,11 +82,16 @@ class RadianceModel(torch.nn.Module):
         if not self.importance_samples or not valid.any():
             return u_start, u_end, valid, None
         with torch.no_grad():
-            ray_id = torch.nonzero(valid)[:, 0]
-            flat_rays = (rays[0][ray_id], rays[1][ray_id])
-            u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
-            sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
-            delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
+            if torch.is_inference_mode_enabled():  # rendering: over the padded intervals, fused
+                _, sigma, delta = midpoint_samples(
+                    *rays, u_start.contiguous(), u_end.contiguous(), valid.contiguous(), self.space, self.field
+                )
+            else:
+                ray_id = torch.nonzero(valid)[:, 0]
+                flat_rays = (rays[0][ray_id], rays[1][ray_id])
+                u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
+                sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
+                delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
             w = compositing_weights(sigma, delta)
             reached = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
         cuts = importance_cuts(u_start, u_end, valid, w, self.importance_samples, randomized, generator)

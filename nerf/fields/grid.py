@@ -6,7 +6,7 @@ the table is (X·Y·Z, C) in `interp`'s volume layout; features (N, C).
 
 import torch
 
-from nerf.fields.interp import interpolate, resample_volume, trilinear, volume_lookup
+from nerf.fields.interp import interpolate, resample_volume, trilinear, trilinear_eager, volume_lookup
 
 
 class GridFeatures(torch.nn.Module):
@@ -21,6 +21,8 @@ class GridFeatures(torch.nn.Module):
         return self.table.shape[1]
 
     def forward(self, points):
+        if torch.compiler.is_compiling():  # traced into a compiled render loop (`model.midpoint_samples`)
+            return trilinear_eager(self.table, points, *self.resolution)
         if torch.is_inference_mode_enabled():  # rendering: no gradient, one fused loop
             return trilinear(self.table, points, *self.resolution)
         index, weight = volume_lookup(points, self.resolution)
