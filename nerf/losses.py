@@ -156,22 +156,23 @@ def distortion(w, u_start, u_end):
 REGULARISERS = {"weight_variance": weight_variance, "distortion": distortion}
 
 
-def grid_tv(table, resolution, vertices=None):
+def grid_tv(table, resolution, vertices=None, offset: int = 0):
     """Total variation of a dense grid table (X·Y·Z, C) in `interp`'s volume layout (vertex
     (i, j, k) is row (i·Y + j)·Z + k): the mean over `vertices` (int64 rows; None: all) of
     Σ over the three axes and the channels of the squared forward difference to the next
     vertex (0 at the last vertex of an axis, which has none). Plenoxels' TV on a random subset
-    of cells: cheap, and 0 for a constant grid (empty or opaque alike). Rows are read through
-    `gather_rows`, so a row-sparse table's gradient stays sparse."""
+    of cells: cheap, and 0 for a constant grid (empty or opaque alike). The volume may be a
+    block of a larger table, starting at row `offset` (`PyramidFeatures`' levels). Rows are read
+    through `gather_rows`, so a row-sparse table's gradient stays sparse."""
     nx, ny, nz = (int(r) for r in resolution)
     if vertices is None:
         vertices = torch.arange(nx * ny * nz, device=table.device)
     if len(vertices) == 0:
         return table.sum() * 0.0
     i, j, k = vertices // (ny * nz), (vertices // nz) % ny, vertices % nz
-    centre = gather_rows(table, vertices)
+    centre = gather_rows(table, vertices + offset)
     total = centre.new_zeros(())
     for inside, step in ((i < nx - 1, ny * nz), (j < ny - 1, nz), (k < nz - 1, 1)):
-        neighbour = gather_rows(table, torch.where(inside, vertices + step, vertices))
+        neighbour = gather_rows(table, torch.where(inside, vertices + step, vertices) + offset)
         total = total + ((neighbour - centre).square().sum(-1) * inside).sum()
     return total / len(vertices)

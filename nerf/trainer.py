@@ -197,14 +197,15 @@ def regulariser_weight(cfg: TrainConfig, p: float) -> float:
 
 def grid_penalty(cfg: TrainConfig, field_, generator=None):
     """`tv_weight` × the colour grid's and `tv_density_weight` × the density grid's total
-    variation (`losses.grid_tv`) on `tv_vertices` random vertices of each (dense grids only);
-    0 when both weights are 0."""
+    variation (`losses.grid_tv`) on `tv_vertices` random vertices of each of their volumes
+    (dense grids and pyramids only; a pyramid's levels summed); 0 when both weights are 0."""
     total = 0.0
     for weight, encoder in ((cfg.tv_weight, field_.colour_encoder), (cfg.tv_density_weight, field_.density_encoder)):
-        table = getattr(encoder, "table", None)
-        if weight > 0 and table is not None:
-            rows = torch.randint(0, table.shape[0], (cfg.tv_vertices,), generator=generator).to(table.device)
-            total = total + weight * losses.grid_tv(table, encoder.resolution, rows)
+        if weight <= 0 or not hasattr(encoder, "volumes"):
+            continue
+        for offset, shape in encoder.volumes:
+            rows = torch.randint(0, shape[0] * shape[1] * shape[2], (cfg.tv_vertices,), generator=generator)
+            total = total + weight * losses.grid_tv(encoder.table, shape, rows.to(encoder.table.device), offset)
     return total
 
 

@@ -89,7 +89,7 @@ def test_resampling_is_exact_for_linear_functions():
 @pytest.mark.parametrize("name", sorted(ENCODERS))
 def test_encoders_grow_and_keep_smooth_content(name):
     g = torch.Generator().manual_seed(0)
-    small = {"grid": (8, 6, 4), "vm": (8, 6, 4), "hash": (16, 16, 16)}[name]
+    small = {"grid": (8, 6, 4), "pyramid": (8, 6, 4), "vm": (8, 6, 4), "hash": (16, 16, 16)}[name]
     options = {"log2_table": 10, "levels": 4, "base_resolution": 4} if name == "hash" else {}
     enc = make_encoder(name, small, 3, g, **options)
     p = torch.rand(64, 3) * 2 - 1
@@ -101,6 +101,23 @@ def test_encoders_grow_and_keep_smooth_content(name):
         torch.testing.assert_close(after, before)
     else:  # bilinear upsampling of a random table keeps interpolated values close
         assert float((after - before).abs().mean()) < 0.5 * float(before.abs().mean())
+
+
+def test_pyramid_is_the_sum_of_its_levels_as_single_grids():
+    g = torch.Generator().manual_seed(0)
+    pyramid = make_encoder("pyramid", (17, 9, 6), 3, g, levels=3)
+    torch.nn.init.normal_(pyramid.table, generator=g)
+    assert pyramid.level_shapes == [(17, 9, 6), (8, 4, 3), (4, 2, 2)]
+    p = torch.rand(200, 3, generator=g) * 2.4 - 1.2  # some outside the cube: clamped
+    expected = torch.zeros(200, 3)
+    for offset, shape in pyramid.volumes:
+        grid = make_encoder("grid", shape, 3, g)
+        n = shape[0] * shape[1] * shape[2]
+        with torch.no_grad():
+            grid.table.copy_(pyramid.table[offset : offset + n])
+        expected += grid(p)
+    torch.testing.assert_close(pyramid(p), expected.detach())
+    assert pyramid.volumes[-1][0] + 4 * 2 * 2 == pyramid.table.shape[0]
 
 
 def test_field_outputs_are_finite_and_positive():

@@ -52,3 +52,20 @@ def test_grid_penalty_weights():
     g = torch.Generator().manual_seed(0)
     expected = 2.0 * grid_tv(field.colour_encoder.table, field.colour_encoder.resolution)
     assert torch.allclose(grid_penalty(cfg, field, g), expected, rtol=0.05)
+
+
+def test_grid_tv_of_a_block_and_a_pyramids_penalty():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(4, 3, 5, 2)), rng.normal(size=(2, 2, 3, 2))
+    table = torch.tensor(np.concatenate([a.reshape(-1, 2), b.reshape(-1, 2)]))
+    rows = torch.tensor([0, 5, 11, 11])
+    assert torch.allclose(grid_tv(table, (2, 2, 3), rows, offset=60), torch.tensor(numpy_tv(b).reshape(-1)[rows].mean()))
+    field = make_field((8, 6, 4), density="grid", colour="pyramid", colour_components=3, density_ratio=0.5)
+    torch.nn.init.normal_(field.colour_encoder.table)
+    cfg = TrainConfig(tv_weight=0.5, tv_vertices=100000)
+    enc = field.colour_encoder
+    expected = 0.5 * sum(
+        numpy_tv(enc.table[o : o + s[0] * s[1] * s[2]].detach().numpy().reshape(*s, 3)).mean() for o, s in enc.volumes
+    )
+    got = grid_penalty(cfg, field, torch.Generator().manual_seed(0))
+    assert abs(float(got.detach()) - expected) < 0.05 * expected

@@ -42,10 +42,11 @@ import torch
 
 from nerf.fields.grid import GridFeatures
 from nerf.fields.hashgrid import HashFeatures
+from nerf.fields.pyramid import PyramidFeatures
 from nerf.fields.heads import ColourHead, density_activation
 from nerf.fields.tensorf import VMFeatures
 
-ENCODERS = {"grid": GridFeatures, "vm": VMFeatures, "hash": HashFeatures}
+ENCODERS = {"grid": GridFeatures, "pyramid": PyramidFeatures, "vm": VMFeatures, "hash": HashFeatures}
 
 
 def scaled(resolution, ratio) -> tuple:
@@ -83,7 +84,7 @@ class Field(torch.nn.Module):
         self.density_encoder = make_encoder(
             density, scaled(self.resolution, density_ratio), density_components, generator, **(density_options or {})
         )
-        if density == "grid":
+        if density in ("grid", "pyramid"):
             with torch.no_grad():
                 self.density_encoder.table.zero_()  # uniform initial fog
         self.colour_encoder = make_encoder(

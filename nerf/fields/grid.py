@@ -17,6 +17,11 @@ class GridFeatures(torch.nn.Module):
         self.table = torch.nn.Parameter(init_scale * torch.randn(n, components, generator=generator))
 
     @property
+    def volumes(self) -> list[tuple[int, tuple]]:
+        """(first row, vertex shape) of the table's one volume."""
+        return [(0, self.resolution)]
+
+    @property
     def out_features(self) -> int:
         return self.table.shape[1]
 
