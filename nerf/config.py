@@ -49,7 +49,9 @@ class TrainConfig:
     field_options: dict = dataclass_field(default_factory=lambda: {"colour_components": 3})
     resolution: tuple = (256, 192, 64)
     initial_resolution: tuple = (128, 96, 32)
-    growth: tuple = (500,)  # steps at which the resolution steps up
+    # Fractions of the run (`trainer.progress_fraction`: of its steps or its time budget) at which
+    # the resolution steps up; 1/6 is step 500 of the default 3000.
+    growth: tuple = (1 / 6,)
     samples_per_ray: int = 32
     importance_samples: int = 0  # points per ray drawn from the coarse weights, splitting the intervals (0: none)
     occupancy_resolution: tuple = (64, 64, 64)

@@ -116,10 +116,12 @@ def learning_rate_factor(cfg: TrainConfig, step: int, p: float) -> float:
     return decay * warm
 
 
-def resolution_at(cfg: TrainConfig, step: int) -> tuple:
-    """Coarse-to-fine: after k of the `growth` steps, each axis is
-    initial·(final/initial)^(k/len(growth)) (TensoRF's log-linear voxel-count schedule)."""
-    k = sum(step >= g for g in cfg.growth)
+def resolution_at(cfg: TrainConfig, p: float) -> tuple:
+    """Coarse-to-fine: past k of the `growth` fractions of training progress p, each axis is
+    initial·(final/initial)^(k/len(growth)) (TensoRF's log-linear voxel-count schedule). In
+    progress, not steps, so that a slow run on a time budget still grows: on the `360` preset
+    (2.6 steps/s) growth at step 500 never came in 180 s."""
+    k = sum(p >= g for g in cfg.growth)
     frac = k / len(cfg.growth) if cfg.growth else 1.0
     return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
 
@@ -584,7 +586,7 @@ def train(
         while progress_fraction(cfg, step, seconds) < 1.0:
             t0 = time.perf_counter()
             p = progress_fraction(cfg, step, seconds)
-            target_res = resolution_at(cfg, step)
+            target_res = resolution_at(cfg, p)
             if target_res != model.field.resolution:
                 model.field.grow(target_res)
                 optimizer = make_optimizer(cfg, model, row_sparse=world == 1)

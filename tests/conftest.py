@@ -78,13 +78,13 @@ def assert_one_line_error(result, *needles):
         assert n in lines[0], lines[0]
 
 
-def small_settings(steps: int) -> dict:
+def small_settings() -> dict:
     """`rawtool train --set` values for a tiny field (low resolution, few samples): seconds, not minutes."""
     return {
         "samples_per_ray": 16,
         "initial_resolution": (16, 12, 8),
         "resolution": (32, 24, 16),
-        "growth": (steps // 3,),
+        "growth": (1 / 3,),
         "occupancy_resolution": (16, 16, 16),
         "occupancy_start": 8,
         "occupancy_every": 8,
@@ -106,7 +106,7 @@ def train_small(scene: Scene, steps: int = 120, mode: str = "raw", seed: int = 0
         mode=mode,
         seed=seed,
         checkpoint_every_s=1e9,
-        trainer=small_settings(steps),
+        trainer=small_settings(),
     )
     return train.run(scene, opts, progress=False)
 

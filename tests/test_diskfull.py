@@ -121,7 +121,7 @@ print(json.dumps({{"first": first, "second": second, "same": same, "hidden": hid
 
 
 def test_a_full_disk_while_training_keeps_its_last_checkpoint_and_resumes(small_filesystems, trained_scene):
-    settings = [a for k, v in small_settings(30).items() for a in ("--set", f"{k}={v!r}")]
+    settings = [a for k, v in small_settings().items() for a in ("--set", f"{k}={v!r}")]
     args = ["--steps", "30", "--time-budget", "0", "--batch-rays", "256", "--checkpoint-every", "0.001", "-q"]
     args += ["--eval-views", "1", *settings]
     out = small_filesystems(

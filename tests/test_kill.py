@@ -37,7 +37,7 @@ from rawtool.stages.poses import PosesOutput
 
 POINTS = int(os.environ.get("RAWTOOL_KILL_POINTS", "3"))
 TRAIN = ["--steps", "24", "--time-budget", "0", "--batch-rays", "256", "--checkpoint-every", "0.1", "--eval-views", "1"]
-TRAIN += ["--eval-every", "1000"] + [a for k, v in small_settings(24).items() for a in ("--set", f"{k}={v!r}")]
+TRAIN += ["--eval-every", "1000"] + [a for k, v in small_settings().items() for a in ("--set", f"{k}={v!r}")]
 COMMANDS = {  # stage → its command's arguments after the scene
     "synth": ["--views", "4", "--width", "64", "--height", "48", "--force"],
     "ingest": [],

@@ -76,7 +76,7 @@ def test_a_second_poses_waits_and_no_wait_names_the_holder(photos_scene, tmp_pat
 def test_two_trainings_started_together_both_finish(trained_scene, tmp_path):
     """The issue's second race: one used to die on the other's temp files."""
     scene = copy_scene(trained_scene, tmp_path / "s", "train*", ".train*")
-    settings = [a for k, v in small_settings(10).items() for a in ("--set", f"{k}={v!r}")]
+    settings = [a for k, v in small_settings().items() for a in ("--set", f"{k}={v!r}")]
     args = ("train", scene.root, "--steps", 10, "--time-budget", 0, "--batch-rays", 256, "--eval-views", 1, "-q")
     args += tuple(settings)
     runs = [start(*args), start(*args)]

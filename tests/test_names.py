@@ -11,7 +11,7 @@ from rawtool.io import colmap
 
 
 def settings(steps: int) -> list[str]:
-    return [a for k, v in small_settings(steps).items() for a in ("--set", f"{k}={v!r}")]
+    return [a for k, v in small_settings().items() for a in ("--set", f"{k}={v!r}")]
 
 
 def test_spaces_accents_and_long_paths_through_every_stage(photos_scene, tmp_path):

@@ -22,6 +22,7 @@ from nerf.trainer import (
     latest_checkpoint,
     learning_rate_factor,
     load_model,
+    progress_fraction,
     resolution_at,
     state_digest,
     train,
@@ -46,7 +47,7 @@ SMALL = TrainConfig(
     samples_per_ray=16,
     initial_resolution=(16, 12, 8),
     resolution=(32, 24, 16),
-    growth=(20,),
+    growth=(0.5,),
     occupancy_resolution=(16, 16, 16),
     occupancy_start=8,
     occupancy_every=8,
@@ -74,11 +75,14 @@ def test_learning_rate_schedule():
 
 
 def test_growth_schedule():
-    cfg = TrainConfig(initial_resolution=(64, 48, 32), resolution=(256, 192, 128), growth=(10, 20))
-    assert resolution_at(cfg, 0) == (64, 48, 32)
-    assert resolution_at(cfg, 10) == (128, 96, 64)
-    assert resolution_at(cfg, 25) == (256, 192, 128)
-    assert resolution_at(replace(cfg, growth=()), 0) == (256, 192, 128)
+    cfg = TrainConfig(initial_resolution=(64, 48, 32), resolution=(256, 192, 128), growth=(0.1, 0.2))
+    assert resolution_at(cfg, 0.0) == (64, 48, 32)
+    assert resolution_at(cfg, 0.1) == (128, 96, 64)
+    assert resolution_at(cfg, 0.25) == (256, 192, 128)
+    assert resolution_at(replace(cfg, growth=()), 0.0) == (256, 192, 128)
+    # A time budget's progress: half the budget spent after 10 of 10⁹ steps is past both.
+    timed = replace(cfg, steps=10**9, time_budget=60.0)
+    assert resolution_at(timed, progress_fraction(timed, 10, 30.0)) == (256, 192, 128)
 
 
 def read_metrics(path):
@@ -202,7 +206,7 @@ def test_short_training_reaches_a_psnr_floor(small_scene, tmp_path):
     truth (affine-aligned sRGB PSNR). Measured: 5.2 dB untrained, 12.6 dB after 300 steps
     (the bilinearly demosaiced noisy input scores 15.0 dB on this tiny, aliased scene; the
     benchmark measures the full-size scenes)."""
-    cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512, eval_every_s=1e9)
+    cfg = replace(SMALL, steps=300, growth=(1 / 3,), batch_rays=512, eval_every_s=1e9)
     result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=small_scene.evaluate)
     assert result.heldout_psnr > 11.0, result.heldout_psnr
     assert result.skipped_steps == 0
@@ -215,7 +219,7 @@ def test_exposure_correction_recovers_a_miscalibration(tmp_path):
     scene = make_scene(tmp_path / "scene", views=6, width=48, height=36, true_poses=True, **BRACKETED)
     bench = prepared(scene)
     assert bench.data.n_shutters == 2
-    cfg = replace(SMALL, steps=300, growth=(100,), batch_rays=512)
+    cfg = replace(SMALL, steps=300, growth=(1 / 3,), batch_rays=512)
     result = train(bench.data, bench.space, cfg, tmp_path / "train")
     gains = result.model.exposure.gains().detach()
     fast = 1 - bench.data.reference_shutter
