@@ -11,10 +11,18 @@ POWER = 1.0
 # §3.2: 1e-2 … 1e-1). The LDR baseline's sRGB L2 is ~10× smaller than RawNeRF's reweighted L2,
 # and at 0.1 the regulariser won on the `360` preset: all weight right in front of each camera,
 # held-out 6.7 dB after 600 steps, against 18.7 dB at 0.01 and 19.0 dB without (400 steps).
+# The raw mode's `srgb_l2` loss is on the LDR scale too: on the `360` preset (470 steps) it
+# collapsed at 0.1 (8.3 dB, all weight in front of the cameras) and trained at 0.01 (17.0 dB).
 REGULARISER_WEIGHTS = {"raw": 0.1, "ldr": 0.01}
 # The raw mode's rendering losses (`nerf.losses.rgb_loss`): the reweighted L2 of eq. 3 and the
 # alternatives of supplement §3.3.
 RGB_LOSSES = ("reweighted_l2", "reweighted_l1", "l2", "l1", "log_l2", "srgb_l2", "nll")
+
+
+def default_regulariser_weight(mode: str, loss: str) -> float:
+    """REGULARISER_WEIGHTS' entry for a run: the LDR baseline's for the losses on the sRGB scale
+    (its own L2, and the raw mode's `srgb_l2`), RawNeRF's for the others."""
+    return REGULARISER_WEIGHTS["ldr" if mode == "ldr" or loss == "srgb_l2" else "raw"]
 
 
 @dataclass
@@ -32,7 +40,7 @@ class TrainConfig:
     epsilon: float = EPSILON
     power: float = POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"
-    regulariser_weight: float | None = None  # None: REGULARISER_WEIGHTS[mode]
+    regulariser_weight: float | None = None  # None: default_regulariser_weight(mode, loss)
     regulariser_anneal: float = 0.0  # fraction of training over which its weight ramps 0 → 1 (0: none)
     tv_weight: float = 0.0  # total variation of the colour grid (`losses.grid_tv`, on `tv_vertices` random vertices)
     tv_density_weight: float = 0.0  # the same on the density grid

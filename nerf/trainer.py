@@ -40,7 +40,7 @@ from pathlib import Path
 import torch
 
 from nerf import distributed, losses
-from nerf.config import REGULARISER_WEIGHTS, TrainConfig
+from nerf.config import TrainConfig, default_regulariser_weight
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
@@ -193,7 +193,9 @@ def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
     """The regulariser's weight at training progress `p` (its mode's default when unset)."""
     ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
-    weight = REGULARISER_WEIGHTS[cfg.mode] if cfg.regulariser_weight is None else cfg.regulariser_weight
+    weight = cfg.regulariser_weight
+    if weight is None:
+        weight = default_regulariser_weight(cfg.mode, cfg.loss)
     return weight * ramp
 
 

@@ -23,6 +23,7 @@ from nerf.trainer import (
     learning_rate_factor,
     load_model,
     progress_fraction,
+    regulariser_weight,
     resolution_at,
     state_digest,
     train,
@@ -72,6 +73,14 @@ def test_learning_rate_schedule():
     assert math.isclose(learning_rate_factor(cfg, 100, 0.0), 1.0)
     assert math.isclose(learning_rate_factor(cfg, 10**6, 0.5), 0.1)
     assert math.isclose(learning_rate_factor(cfg, 10**6, 1.0), 0.01)
+
+
+def test_regulariser_weight_defaults_by_loss_scale():
+    assert regulariser_weight(TrainConfig(), 0.5) == 0.1  # RawNeRF's reweighted L2
+    assert regulariser_weight(TrainConfig(mode="ldr"), 0.5) == 0.01  # the LDR baseline's sRGB L2
+    assert regulariser_weight(TrainConfig(loss="srgb_l2"), 0.5) == 0.01  # raw mode, same scale
+    annealed = TrainConfig(loss="srgb_l2", regulariser_weight=0.2, regulariser_anneal=0.5)
+    assert math.isclose(regulariser_weight(annealed, 0.25), 0.1)  # an explicit weight, half ramped
 
 
 def test_growth_schedule():

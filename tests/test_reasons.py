@@ -25,7 +25,11 @@ def test_train_reasons():
     assert "32 more drawn" in train.sampling_reason("360", {})
     assert train.sampling_reason("360", {"importance_samples": 0}).endswith("importance_samples set by --set")
     assert train.regulariser_reason(TrainConfig(mode="ldr"), train.TrainOptions()).startswith(
-        "weight_variance, weight 0.01, the ldr mode's default"
+        "weight_variance, weight 0.01, the default for ldr mode's sRGB L2"
+    )
+    assert train.regulariser_reason(TrainConfig(), train.TrainOptions()).startswith("weight_variance, weight 0.1,")
+    assert ", weight 0.01, the default for raw mode's srgb_l2" in train.regulariser_reason(
+        TrainConfig(loss="srgb_l2"), train.TrainOptions()
     )
     assert "(--regulariser-weight)" in train.regulariser_reason(
         TrainConfig(), train.TrainOptions(regulariser_weight=0.3)

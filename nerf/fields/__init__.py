@@ -42,8 +42,8 @@ import torch
 
 from nerf.fields.grid import GridFeatures
 from nerf.fields.hashgrid import HashFeatures
-from nerf.fields.pyramid import PyramidFeatures
 from nerf.fields.heads import ColourHead, density_activation
+from nerf.fields.pyramid import PyramidFeatures
 from nerf.fields.tensorf import VMFeatures
 
 ENCODERS = {"grid": GridFeatures, "pyramid": PyramidFeatures, "vm": VMFeatures, "hash": HashFeatures}

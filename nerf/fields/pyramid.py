@@ -20,9 +20,7 @@ def level_resolutions(resolution, levels: int, scale: float) -> list[tuple]:
 
 
 class PyramidFeatures(torch.nn.Module):
-    def __init__(
-        self, resolution, components: int = 1, levels: int = 3, scale: float = 2.0, init_scale: float = 0.1, generator=None
-    ):
+    def __init__(self, resolution, components=1, levels=3, scale=2.0, init_scale=0.1, generator=None):
         super().__init__()
         self.levels, self.scale = int(levels), float(scale)
         self.resolution = tuple(int(r) for r in resolution)

@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from nerf.config import EPSILON, POWER, REGULARISER_WEIGHTS, RGB_LOSSES, TrainConfig
+from nerf.config import EPSILON, POWER, RGB_LOSSES, TrainConfig, default_regulariser_weight
 from rawtool import locks
 from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
@@ -261,9 +261,11 @@ def regulariser_reason(cfg: TrainConfig, opts: TrainOptions) -> str:
         return "no weight regulariser (--regulariser none)"
     if opts.regulariser_weight is not None:
         return f"{cfg.regulariser}, weight {opts.regulariser_weight:g} (--regulariser-weight)"
+    weight = default_regulariser_weight(cfg.mode, cfg.loss)
+    loss = "sRGB L2" if cfg.mode == "ldr" else cfg.loss
     return (
-        f"{cfg.regulariser}, weight {REGULARISER_WEIGHTS[cfg.mode]:g}, the {cfg.mode} mode's default: relative to "
-        "its rendering loss (RawNeRF's reweighted L2 ~10× the LDR baseline's sRGB L2)"
+        f"{cfg.regulariser}, weight {weight:g}, the default for {cfg.mode} mode's {loss}: relative to the "
+        "rendering loss (RawNeRF's reweighted L2 ~10× the LDR baseline's sRGB L2, and the raw mode's srgb_l2)"
     )
 
 
