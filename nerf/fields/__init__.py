@@ -1,7 +1,7 @@
 """Radiance fields: maps from points in the cube [-1, 1]³ to density and linear colour.
 
 A `Field` pairs a density encoder with a colour encoder, each one of `ENCODERS` (a dense
-grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(points)` gives
+grid, a dense multi-resolution grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(points)` gives
 σ (N,), `colour(points, dirs)` linear colour (N, 3); they are separate calls so that colour
 is evaluated only where a sample's compositing weight matters (TensoRF's trick).
 `resolution` (X, Y, Z) is the colour encoder's; the density encoder runs at
@@ -36,6 +36,8 @@ poses.) The VM's backward pass is a 16-channel scatter of 12 lookups per sample,
 grid's a 3-channel scatter of 8; the VM generalises no better in 3 minutes. So the default is
 a dense density grid at half resolution (one channel) and a dense RGB grid at full
 resolution, coloured through a 3×3 linear head and exp (view-independent, `sh_degree` 0).
+The multi-resolution grid (`pyramid`) gained 0.4 dB on clean LLFF fern at 1300 steps for ~1.2×
+the step time and nothing on its dark version (README, `rawtool train`): not the default.
 """
 
 import torch
