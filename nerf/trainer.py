@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 from nerf import distributed, losses
-from nerf.config import REGULARISER_WEIGHTS, TrainConfig
+from nerf.config import TrainConfig, default_regulariser_weight
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
 from nerf.fields.heads import colour_shift_for
@@ -126,10 +126,12 @@ def learning_rate_factor(cfg: TrainConfig, step: int, p: float) -> float:
     return decay * warm
 
 
-def resolution_at(cfg: TrainConfig, step: int) -> tuple:
-    """Coarse-to-fine: after k of the `growth` steps, each axis is
-    initial·(final/initial)^(k/len(growth)) (TensoRF's log-linear voxel-count schedule)."""
-    k = sum(step >= g for g in cfg.growth)
+def resolution_at(cfg: TrainConfig, p: float) -> tuple:
+    """Coarse-to-fine: past k of the `growth` fractions of training progress p, each axis is
+    initial·(final/initial)^(k/len(growth)) (TensoRF's log-linear voxel-count schedule). In
+    progress, not steps, so that a slow run on a time budget still grows: on the `360` preset
+    (2.6 steps/s) growth at step 500 never came in 180 s."""
+    k = sum(p >= g for g in cfg.growth)
     frac = k / len(cfg.growth) if cfg.growth else 1.0
     return tuple(int(round(a * (b / a) ** frac)) for a, b in zip(cfg.initial_resolution, cfg.resolution))
 
@@ -201,20 +203,23 @@ def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
     """The regulariser's weight at training progress `p` (its mode's default when unset)."""
     ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
-    weight = REGULARISER_WEIGHTS[cfg.mode] if cfg.regulariser_weight is None else cfg.regulariser_weight
+    weight = cfg.regulariser_weight
+    if weight is None:
+        weight = default_regulariser_weight(cfg.mode, cfg.loss)
     return weight * ramp
 
 
 def grid_penalty(cfg: TrainConfig, field_, generator=None):
     """`tv_weight` × the colour grid's and `tv_density_weight` × the density grid's total
-    variation (`losses.grid_tv`) on `tv_vertices` random vertices of each (dense grids only);
-    0 when both weights are 0."""
+    variation (`losses.grid_tv`) on `tv_vertices` random vertices of each of their volumes
+    (dense grids and pyramids only; a pyramid's levels summed); 0 when both weights are 0."""
     total = 0.0
     for weight, encoder in ((cfg.tv_weight, field_.colour_encoder), (cfg.tv_density_weight, field_.density_encoder)):
-        table = getattr(encoder, "table", None)
-        if weight > 0 and table is not None:
-            rows = torch.randint(0, table.shape[0], (cfg.tv_vertices,), generator=generator).to(table.device)
-            total = total + weight * losses.grid_tv(table, encoder.resolution, rows)
+        if weight <= 0 or not hasattr(encoder, "volumes"):
+            continue
+        for offset, shape in encoder.volumes:
+            rows = torch.randint(0, shape[0] * shape[1] * shape[2], (cfg.tv_vertices,), generator=generator)
+            total = total + weight * losses.grid_tv(encoder.table, shape, rows.to(encoder.table.device), offset)
     return total
 
 
@@ -595,7 +600,7 @@ def train(
         while progress_fraction(cfg, step, seconds) < 1.0:
             t0 = time.perf_counter()
             p = progress_fraction(cfg, step, seconds)
-            target_res = resolution_at(cfg, step)
+            target_res = resolution_at(cfg, p)
             if target_res != model.field.resolution:
                 model.field.grow(target_res)
                 optimizer = make_optimizer(cfg, model, row_sparse=world == 1)

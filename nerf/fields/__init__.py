@@ -1,7 +1,7 @@
 """Radiance fields: maps from points in the cube [-1, 1]³ to density and linear colour.
 
 A `Field` pairs a density encoder with a colour encoder, each one of `ENCODERS` (a dense
-grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(points)` gives
+grid, a dense multi-resolution grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(points)` gives
 σ (N,), `colour(points, dirs)` linear colour (N, 3); they are separate calls so that colour
 is evaluated only where a sample's compositing weight matters (TensoRF's trick).
 `resolution` (X, Y, Z) is the colour encoder's; the density encoder runs at
@@ -36,6 +36,8 @@ poses.) The VM's backward pass is a 16-channel scatter of 12 lookups per sample,
 grid's a 3-channel scatter of 8; the VM generalises no better in 3 minutes. So the default is
 a dense density grid at half resolution (one channel) and a dense RGB grid at full
 resolution, coloured through a 3×3 linear head and exp (view-independent, `sh_degree` 0).
+The multi-resolution grid (`pyramid`) gained 0.4 dB on clean LLFF fern at 1300 steps for ~1.2×
+the step time and nothing on its dark version (README, `rawtool train`): not the default.
 """
 
 import torch
@@ -43,9 +45,10 @@ import torch
 from nerf.fields.grid import GridFeatures
 from nerf.fields.hashgrid import HashFeatures
 from nerf.fields.heads import ColourHead, density_activation
+from nerf.fields.pyramid import PyramidFeatures
 from nerf.fields.tensorf import VMFeatures
 
-ENCODERS = {"grid": GridFeatures, "vm": VMFeatures, "hash": HashFeatures}
+ENCODERS = {"grid": GridFeatures, "pyramid": PyramidFeatures, "vm": VMFeatures, "hash": HashFeatures}
 
 
 def scaled(resolution, ratio) -> tuple:
@@ -83,7 +86,7 @@ class Field(torch.nn.Module):
         self.density_encoder = make_encoder(
             density, scaled(self.resolution, density_ratio), density_components, generator, **(density_options or {})
         )
-        if density == "grid":
+        if density in ("grid", "pyramid"):
             with torch.no_grad():
                 self.density_encoder.table.zero_()  # uniform initial fog
         self.colour_encoder = make_encoder(
