@@ -10,8 +10,8 @@ memory-mapped burst that holds the held-out frames too); `mask` (N, H, W), per c
 per image: `ratio` = t_i / t_max and `shutter` = index of its shutter speed among the
 distinct ones (`exposure`); both None for LDR targets.
 
-Progress p ∈ [0, 1] drives the learning rate and the regulariser's annealing:
-p = max(step / steps, train_seconds / time_budget); growth and occupancy updates go by step.
+Progress p ∈ [0, 1] drives the learning rate, the coarse-to-fine growth and the regulariser's
+annealing: p = max(step / steps, train_seconds / time_budget); occupancy updates go by step.
 Training seconds exclude held-out evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
 step-limited run is bit-reproducible for a seed, a time-limited one is not.
 Files in `out_dir`: `checkpoint.pt`, `checkpoint.prev.pt` while training (the one before, so
