@@ -201,7 +201,7 @@ def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
-    """The regulariser's weight at training progress `p` (its mode's default when unset)."""
+    """The regulariser's weight at training progress `p` (`default_regulariser_weight` when unset)."""
     ramp = min(1.0, p / cfg.regulariser_anneal) if cfg.regulariser_anneal > 0 else 1.0
     weight = cfg.regulariser_weight
     if weight is None:

@@ -1,9 +1,10 @@
 """Radiance fields: maps from points in the cube [-1, 1]³ to density and linear colour.
 
 A `Field` pairs a density encoder with a colour encoder, each one of `ENCODERS` (a dense
-grid, a dense multi-resolution grid, TensoRF's VM factorisation, a hash grid), and a `ColourHead`. `density(points)` gives
-σ (N,), `colour(points, dirs)` linear colour (N, 3); they are separate calls so that colour
-is evaluated only where a sample's compositing weight matters (TensoRF's trick).
+grid, a dense multi-resolution grid, TensoRF's VM factorisation, a hash grid), and a
+`ColourHead`. `density(points)` gives σ (N,), `colour(points, dirs)` linear colour (N, 3);
+they are separate calls so that colour is evaluated only where a sample's compositing weight
+matters (TensoRF's trick).
 `resolution` (X, Y, Z) is the colour encoder's; the density encoder runs at
 `density_ratio` × that (a number, or one per axis). `grow(resolution)` resamples both (coarse-to-fine);
 `parameter_groups()` splits the 'density' and colour 'grid' tables from 'net' weights (each
