@@ -4,8 +4,8 @@ The eight codes are the symmetries of the rectangle (1: as stored; 6: rotate 90�
 phones tag portrait shots held upright; 8: 90° anticlockwise). A DNG carries the tag in IFD0 and
 a JPEG in its EXIF block; a camera's raw pixels are always stored in the sensor's orientation,
 and COLMAP reads a JPEG's pixels as stored (it ignores the tag: checked on pycolmap 4.2), so
-`rawtool poses` turns a camera JPEG by `to_raw(jpeg_tag, raw_tag)` before COLMAP sees it.
-Pure numpy.
+`rawtool poses` turns a camera JPEG by `to_raw(jpeg_tag, raw_tag)` before COLMAP sees it, and
+a shipped transforms.json camera by `turn_camera`. Pure numpy.
 """
 
 from __future__ import annotations
@@ -81,3 +81,27 @@ def parse(value) -> int | None:
     except (TypeError, ValueError, IndexError):
         return None
     return code if code in _STEPS else None
+
+
+QUARTER_TURNS = {1: 0, 6: 1, 3: 2, 8: 3}  # the rotations among the codes: clockwise quarter turns
+_AXES_TURN = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x' = −y, y' = x
+
+
+def turn_camera(terms: dict, c2w: np.ndarray, code: int) -> tuple[dict, np.ndarray]:
+    """A camera of a w×h image (`terms`: w, h, fx, fy, cx, cy, optionally k1, k2, p1, p2, in
+    pixels with edges at 0 and w, h; `c2w` 4×4 in OpenCV axes) → the same camera for the image
+    turned by `code`, a rotation (1, 3, 6, 8; mirrors make a left-handed camera: ValueError).
+    One clockwise quarter turn (code 6, `np.rot90(a, -1)`) takes pixel (u, v) to (h − v, u), so
+    the camera's axes turn about the optical axis, x' = −y, y' = x: w' = h, h' = w, fx' = fy,
+    fy' = fx, cx' = h − cy, cy' = cx; radial k1, k2 are unchanged (they see r² only), OpenCV's
+    tangential terms become p1' = p2, p2' = −p1; and c2w' = c2w · diag(Rᵀ, 1), R the turn of
+    the axes. 180° and 90° anticlockwise are two and three such turns."""
+    if code not in QUARTER_TURNS:
+        raise ValueError(f"EXIF orientation {code} is a mirror image, not a rotation")
+    t, m = dict(terms), np.array(c2w, dtype=np.float64)
+    for _ in range(QUARTER_TURNS[code]):
+        t |= {"w": t["h"], "h": t["w"], "fx": t["fy"], "fy": t["fx"], "cx": t["h"] - t["cy"], "cy": t["cx"]}
+        if "p1" in t:
+            t["p1"], t["p2"] = t["p2"], -t["p1"]
+        m[:3, :3] = m[:3, :3] @ _AXES_TURN.T
+    return t, m

@@ -496,6 +496,105 @@ def test_transforms_json_round_trip_and_bounds_by_triangulation(photos_scene, tm
     assert given["decisions"]["source"]["value"] == "--near/--far" and given["output"]["near"] == 1.5
 
 
+def _project(cam: dict, c2w, points):
+    """Pixels (u, v) of world points seen by an OpenCV camera (`cam`: fx, fy, cx, cy, k1, k2,
+    p1, p2; c2w in OpenCV axes): the model written out here, apart from rawtool's."""
+    p = (np.linalg.inv(c2w) @ np.c_[points, np.ones(len(points))].T)[:3]
+    x, y = p[0] / p[2], p[1] / p[2]
+    r2 = x * x + y * y
+    radial = 1 + cam["k1"] * r2 + cam["k2"] * r2 * r2
+    xd = x * radial + 2 * cam["p1"] * x * y + cam["p2"] * (r2 + 2 * x * x)
+    yd = y * radial + cam["p1"] * (r2 + 2 * y * y) + 2 * cam["p2"] * x * y
+    return np.stack([cam["fx"] * xd + cam["cx"], cam["fy"] * yd + cam["cy"]], axis=1)
+
+
+def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientation(tiny_scene, tmp_path):
+    """A phone capture mixing orientations (views 1 and 3 portrait: raw frames and JPEGs tagged
+    Orientation 6, pixels in the sensor's landscape), posed by a tool that saw the images as
+    displayed: those frames' cameras are 48×64, turned 90° clockwise, with their own intrinsics.
+    The export is made here by an independent formula (K' = A·K·Rᵀ with A the pixel map of
+    `np.rot90(·, -1)`, checked by projecting points onto an index image turned by
+    `exif_orient`); the import gives back the true raw-orientation cameras within 1e-6 and
+    projects points to the same raw pixels."""
+    from conftest import copy_scene
+
+    from rawtool.io.images import read_frame
+    from rawtool.orientation import exif_orient
+
+    scene = copy_scene(tiny_scene, tmp_path / "s")
+    portrait = ("view_001", "view_003")
+    for name in portrait:
+        set_dng_orientation(scene.raw_dir / f"{name}.dng", 6)
+        jpg = scene.images_dir / f"{name}.jpg"
+        write_tagged_jpeg(jpg, read_frame(jpg), 6)
+    truth = Cameras.from_synth_views(scene.synth_truth()["views"])
+    W, H = truth.width, truth.height
+    fx, fy, cx, cy = truth.intrinsics  # synth's: fx = fy, centred; moved so that a swap shows
+    cam = {"fx": fx, "fy": 1.05 * fy, "cx": cx + 3.3, "cy": cy - 2.1, "k1": 0.05, "k2": -0.01, "p1": 2e-3, "p2": -3e-3}
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    A = np.array([[0, -1, H], [1, 0, 0], [0, 0, 1.0]])  # raw pixel (u, v) → displayed (H − v, u)
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # camera axes of the displayed image: x' = −y, y' = x
+    Kd = A @ K @ R.T
+    assert np.allclose(Kd, np.triu(Kd)) and Kd[0, 1] == 0 and (np.diag(Kd) > 0).all()
+    shown = {"fx": Kd[0, 0], "fy": Kd[1, 1], "cx": Kd[0, 2], "cy": Kd[1, 2], "k1": cam["k1"], "k2": cam["k2"]}
+    shown |= {"p1": cam["p2"], "p2": -cam["p1"]}  # x_d' = −y_d, y_d' = x_d, regrouped
+    gl = np.diag([1.0, -1, -1, 1])  # OpenCV ↔ OpenGL camera axes
+    rng = np.random.default_rng(0)
+    frames, points = [], {}
+    for name, c2w in zip(truth.names, truth.c2w):
+        local = np.c_[rng.uniform(-0.3, 0.3, (6, 2)), rng.uniform(2, 4, 6)]
+        points[name] = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
+        frame = {"file_path": f"images/{name}.jpg", "transform_matrix": (c2w @ gl).tolist()}
+        if name in portrait:
+            c2w_d = c2w.copy()
+            c2w_d[:3, :3] = c2w[:3, :3] @ R.T
+            uv, uvd = _project(cam, c2w, points[name]), _project(shown, c2w_d, points[name])
+            np.testing.assert_allclose(uvd, (A[:2, :2] @ uv.T).T + A[:2, 2], atol=1e-9)
+            index = np.arange(W * H).reshape(H, W)
+            np.testing.assert_array_equal(
+                exif_orient(index, 6)[uvd[:, 1].astype(int), uvd[:, 0].astype(int)],
+                index[uv[:, 1].astype(int), uv[:, 0].astype(int)],
+            )
+            frame |= {"w": H, "h": W, "fl_x": shown["fx"], "fl_y": shown["fy"], "cx": shown["cx"], "cy": shown["cy"]}
+            frame |= {k: shown[k] for k in ("k1", "k2", "p1", "p2")} | {"transform_matrix": (c2w_d @ gl).tolist()}
+        frames.append(frame)
+    top = {"camera_model": "OPENCV", "w": W, "h": H, "fl_x": cam["fx"], "fl_y": cam["fy"], "cx": cam["cx"]}
+    top |= {"cy": cam["cy"]} | {k: cam[k] for k in ("k1", "k2", "p1", "p2")}
+    scene.transforms_json.write_text(json.dumps(top | {"frames": frames}))
+    m = stage.run(scene, stage.PosesOptions(), progress=False)
+    assert m["decisions"]["orientation"]["value"] == {n: 8 for n in portrait}, m["decisions"]["orientation"]
+    assert "as displayed" in m["decisions"]["orientation"]["why"]
+    got = stage.PosesOutput.cameras(scene)
+    assert got.names == truth.names and (got.width, got.height) == (W, H) and got.model == "OPENCV"
+    np.testing.assert_allclose(got.intrinsics + got.distortion, tuple(cam.values()), atol=1e-6)
+    np.testing.assert_allclose(got.c2w, truth.c2w, atol=1e-6)
+    terms = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"), got.intrinsics + got.distortion))
+    for name, c2w_got, c2w in zip(got.names, got.c2w, truth.c2w):
+        np.testing.assert_allclose(_project(terms, c2w_got, points[name]), _project(cam, c2w, points[name]), atol=1e-6)
+    assert not (scene.stage_dir("poses") / "images").exists()  # the JPEGs' pixels are the raw frames' already
+
+
+def test_transforms_json_sizes_no_turn_explains_are_one_line(tiny_scene, tmp_path):
+    """A camera size that is neither the raw frame's nor its turn by an EXIF tag, one turned
+    90° with no tag saying which way, and a mirror-image tag: one line each, nothing written."""
+    from conftest import copy_scene
+
+    scene = copy_scene(tiny_scene, tmp_path / "s")
+    frames = [{"file_path": f"images/view_00{i}.jpg", "transform_matrix": np.eye(4).tolist()} for i in range(4)]
+    for size, needles in (
+        ((50, 50), ("frame 0 (images/view_000.jpg)", "w×h 50×50 is not view_000.dng's 64×48", "re-export")),
+        ((48, 64), ("w×h 48×64", "turned by 90° with no EXIF Orientation saying which way")),
+    ):
+        obj = {"fl_x": 50.0, "w": size[0], "h": size[1], "frames": frames}
+        scene.transforms_json.write_text(json.dumps(obj))
+        assert_one_line_error(run_cli("poses", scene.root), *needles)
+        assert_nothing_written(scene.root)
+    set_dng_orientation(scene.raw_dir / "view_000.dng", 2)
+    scene.transforms_json.write_text(json.dumps({"fl_x": 50.0, "w": 64, "h": 48, "frames": frames}))
+    assert_one_line_error(run_cli("poses", scene.root), "frame 0", "mirror image", "Orientation 2")
+    assert_nothing_written(scene.root)
+
+
 def test_instant_ngp_transforms_json_reads_its_angle_and_3x4_matrices(tmp_path):
     """instant-ngp's variant: camera_angle_x instead of fl_x, no camera_model (pinhole), 3×4
     matrices, file paths without an extension; bad ones are one line naming the file."""

@@ -386,44 +386,64 @@ _INTRINSICS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2",
 
 
 def read_transforms_json(path: Path) -> tuple[Cameras, list[str]]:
-    """(cameras, file paths as written) of a nerfstudio / instant-ngp `transforms.json`: one
-    shared camera from the top-level intrinsics, each overridden by a frame's own (they must
-    agree: one camera); `fl_x` or, failing it, instant-ngp's `camera_angle_x` (fl_x =
-    w / (2 tan(angle / 2))), `fl_y` (else `camera_angle_y`, else fl_x), `cx, cy` (default the
-    centre), `w, h`, OpenCV's `k1, k2, p1, p2`; an OPENCV camera (or any distortion) becomes an
-    OPENCV camera, else PINHOLE. Per frame `transform_matrix` (camera-to-world in OpenGL axes,
-    3×4 or 4×4) → OpenCV axes, and `file_path` (relative to the file's folder); views are named
-    by the file stems. One-line errors for everything else."""
+    """(cameras, file paths as written) of a nerfstudio / instant-ngp `transforms.json`: its
+    frames (`read_transforms_frames`) as one shared camera (`transforms_cameras`)."""
+    return transforms_cameras(read_transforms_frames(path), path)
+
+
+def read_transforms_frames(path: Path) -> list[dict]:
+    """The frames of a nerfstudio / instant-ngp `transforms.json`, each {terms, c2w, file_path}:
+    the camera `terms` (model, w, h, fx, fy, cx, cy and, for OPENCV, k1, k2, p1, p2) from the
+    top-level intrinsics, each overridden by a frame's own; `fl_x` or, failing it, instant-ngp's
+    `camera_angle_x` (fl_x = w / (2 tan(angle / 2))), `fl_y` (else `camera_angle_y`, else fl_x),
+    `cx, cy` (default the centre), `w, h`, OpenCV's `k1, k2, p1, p2`; an OPENCV camera (or any
+    distortion) becomes an OPENCV camera, else PINHOLE. `transform_matrix` (camera-to-world in
+    OpenGL axes, 3×4 or 4×4) → `c2w` in OpenCV axes, and `file_path` (relative to the file's
+    folder). One-line errors for everything else."""
     path = Path(path)
-    fix = "write it as nerfstudio does (ns-process-data) or remove it to run COLMAP"
     try:
         obj = json.loads(path.read_text())
         frames = obj["frames"]
         if not isinstance(frames, list) or not frames:
             raise ValueError("no frames")
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise RawtoolError(f"{path}: unreadable transforms.json ({type(e).__name__}: {e}); {fix}") from None
-    terms, c2w, files = None, [], []
+        raise RawtoolError(f"{path}: unreadable transforms.json ({type(e).__name__}: {e}); {_TRANSFORMS_FIX}") from None
+    out = []
     for i, frame in enumerate(frames):
         try:
-            mine = _transform_intrinsics({**obj, **frame}, path)
+            terms = _transform_intrinsics({**obj, **frame}, path)
             m = np.asarray(frame["transform_matrix"], dtype=np.float64)
             if m.shape not in ((4, 4), (3, 4)) or not np.isfinite(m).all():
                 raise ValueError(f"transform_matrix of shape {m.shape}")
-            files.append(str(frame["file_path"]))
+            file_path = str(frame["file_path"])
         except (KeyError, TypeError, ValueError) as e:
-            raise RawtoolError(f"{path}: frame {i}: {type(e).__name__}: {e}; {fix}") from None
-        if terms is None:
-            terms = mine
-        elif any(abs(mine[k] - terms[k]) > 1e-9 * max(1.0, abs(terms[k])) for k in terms if k != "model"):
+            raise RawtoolError(f"{path}: frame {i}: {type(e).__name__}: {e}; {_TRANSFORMS_FIX}") from None
+        c2w = c2w_to_opengl(np.vstack([m[:3], [0, 0, 0, 1]]))  # OpenGL ↔ OpenCV: the same flip
+        out.append({"terms": terms, "c2w": c2w, "file_path": file_path})
+    return out
+
+
+def transforms_cameras(frames: list[dict], path: Path) -> tuple[Cameras, list[str]]:
+    """(cameras, file paths) of `read_transforms_frames`' frames, which must share one camera;
+    views are named by the file stems. `path` names the file in errors."""
+    terms = frames[0]["terms"]
+    for i, frame in enumerate(frames):
+        mine = frame["terms"]
+        if mine.keys() != terms.keys() or any(
+            abs(mine[k] - terms[k]) > 1e-9 * max(1.0, abs(terms[k])) for k in terms if k != "model"
+        ):
             raise RawtoolError(f"{path}: frame {i} has other intrinsics than frame 0; rawtool needs one shared camera")
-        c2w.append(c2w_to_opengl(np.vstack([m[:3], [0, 0, 0, 1]])))  # OpenGL ↔ OpenCV: the same flip
+    files = [f["file_path"] for f in frames]
     names = [Path(f).stem for f in files]
     if len(set(names)) != len(names):
         raise RawtoolError(f"{path}: two frames name one image; one pose per image")
+    terms = dict(terms)
     model = terms.pop("model")
     width, height = int(terms.pop("w")), int(terms.pop("h"))
-    return Cameras.from_terms(model, width, height, terms, np.stack(c2w), names), files
+    return Cameras.from_terms(model, width, height, terms, np.stack([f["c2w"] for f in frames]), names), files
+
+
+_TRANSFORMS_FIX = "write it as nerfstudio does (ns-process-data) or remove it to run COLMAP"
 
 
 def _transform_intrinsics(d: dict, path: Path) -> dict:

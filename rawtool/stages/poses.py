@@ -375,11 +375,18 @@ def _final_rel(scene: Scene, w: StageWriter, path: Path) -> str:
 
 
 def _transforms_cameras(scene: Scene, w: StageWriter, images: dict[str, Path]):
-    """(cameras, files by view, cameras.json extras) of the scene's `transforms.json`: its views
+    """(cameras, files by view, cameras.json extras) of the scene's `transforms.json`: each
+    frame's camera turned into its raw frame's pixel orientation (`transforms_turns`), its views
     matched to the camera images (else the raw frames) by stem, case aside, named as the images,
-    the intrinsics scaled to the images' size."""
+    the intrinsics scaled to the images' size (the images turned as for COLMAP, `image_turns`,
+    so that `bounds` triangulates on pixels the cameras fit)."""
     path = scene.transforms_json
-    shipped, file_paths = colmap.read_transforms_json(path)
+    frames = colmap.read_transforms_frames(path)
+    turns = transforms_turns(scene, path, frames, images)
+    for frame, t in zip(frames, turns):
+        if t is not None:
+            frame["terms"], frame["c2w"] = orientation.turn_camera(frame["terms"], frame["c2w"], t["turn"])
+    shipped, file_paths = colmap.transforms_cameras(frames, path)
     pool = images or {p.stem: p for p in scene.raw_files()}
     by_key = {view_key(n): n for n in pool}
     names = [by_key.get(view_key(n), n) for n in shipped.names]
@@ -388,21 +395,30 @@ def _transforms_cameras(scene: Scene, w: StageWriter, images: dict[str, Path]):
     if len(missing) == len(names):
         where = scene.images_dir if images else scene.raw_dir
         raise RawtoolError(f"{path}: none of its {len(names)} frames ({file_paths[0]}, …) names a file in {where}")
+    image_turned = 0
     if images:
-        width, height = _check_images([images[n] for n in names if n in images])
+        image_turn = image_turns(scene, list(images.values()))
+        image_turned = sum(t["turn"] != 1 for t in image_turn.values())
+        pool = {f.stem: f for f in _turned_images(w, list(images.values()), image_turn)}
+        width, height = _check_images([pool[n] for n in names if n in pool])
         if abs(height / shipped.height - width / shipped.width) > 0.01:
             raise RawtoolError(
-                f"{path}: w×h {shipped.width}×{shipped.height} has another aspect ratio than the images "
-                f"({width}×{height})"
+                f"{path}: w×h {shipped.width}×{shipped.height} (in the raw frames' orientation) has another "
+                f"aspect ratio than the images ({width}×{height})"
             )
         cameras = cameras.scaled(width, height)
     w.decide("colmap", "skipped", f"the scene ships {path.name} (another tool's poses); pass --force to run COLMAP")
+    w.decide(
+        "orientation",
+        {n: t["turn"] for n, t in zip(names, turns) if t is not None and t["turn"] != 1},
+        transforms_orientation_reason(path.name, turns, image_turned),
+    )
     scale = cameras.width / shipped.width
     w.decide(
         "intrinsics",
         cameras.model,
         f"from {path.name}: fx {shipped.fx:.6g}, fy {shipped.fy:.6g}, cx {shipped.cx:.6g}, cy {shipped.cy:.6g} px "
-        f"at {shipped.width}×{shipped.height}"
+        f"at {shipped.width}×{shipped.height} (in the raw frames' orientation)"
         + (f", scaled ×{scale:.4g} to the {cameras.width}×{cameras.height} images" if scale != 1 else "")
         + f"; distortion k1, k2, p1, p2 = {', '.join(f'{v:.4g}' for v in cameras.distortion)}",
     )
@@ -414,6 +430,99 @@ def _transforms_cameras(scene: Scene, w: StageWriter, images: dict[str, Path]):
     if missing:
         w.warn(f"{path}: {len(missing)} frame(s) name no file of the scene ({', '.join(missing[:8])}); left out")
     return cameras, pool, {"shipped_files": dict(zip(names, file_paths))}
+
+
+def _fits(size: tuple, turn: int, raw_size: tuple) -> bool:
+    """Whether an image of `size` (w, h) turned by `turn` has the aspect ratio of `raw_size`
+    (within 1 %: a tool may have downscaled it)."""
+    w, h = orientation.oriented_size(*size, turn)
+    return abs(w / h - raw_size[0] / raw_size[1]) <= 0.01 * raw_size[0] / raw_size[1]
+
+
+def transforms_turns(scene: Scene, path: Path, frames: list[dict], images: dict[str, Path]) -> list[dict | None]:
+    """Per frame of a transforms.json, how to turn its camera into its raw frame's pixel
+    orientation: {turn (an EXIF rotation code), seen, tag (the JPEG's Orientation, None without
+    one), raw_tag}, None for a frame without a raw frame (taken as it is). The exporting tool saw
+    the image either `stored` (the JPEG's pixels, or the raw frame's, as COLMAP and nerfstudio
+    read them: turn `to_raw(tag, raw_tag)`) or `displayed` (EXIF applied, as phone apps and
+    Polycam show it: turn `to_raw(1, raw_tag)`); the camera's w×h, turned, must have the raw
+    frame's aspect ratio. Where both fit with different turns (180° tags), the frames the size
+    tells about decide which the tool did (else `displayed`). One-line errors for a size no turn
+    explains and for mirror-image orientations."""
+    from rawtool.io.dng import read_layout
+    from rawtool.io.images import image_header
+
+    raws = {view_key(p.stem): p for p in scene.raw_files()}
+    jpegs = {view_key(n): f for n, f in images.items()}
+    found: list = []
+    for i, frame in enumerate(frames):
+        key = view_key(Path(frame["file_path"]).stem)
+        raw = raws.get(key)
+        if raw is None:
+            found.append(None)
+            continue
+        raw_w, raw_h, raw_tag = read_layout(raw, scene.sidecar(raw))
+        tag = image_header(jpegs[key])[2] if key in jpegs else None
+        size = (frame["terms"]["w"], frame["terms"]["h"])
+        ways = {
+            "stored": orientation.to_raw(raw_tag if tag is None else tag, raw_tag),
+            "displayed": orientation.to_raw(1, raw_tag),
+        }
+        fits = {seen: turn for seen, turn in ways.items() if _fits(size, turn, (raw_w, raw_h))}
+        where = f"{path}: frame {i} ({frame['file_path']})"
+        tags = f"Orientation {raw_tag}" + ("" if tag is None else f", its JPEG's {tag}")
+        if not fits:
+            turned = _fits(size, 6, (raw_w, raw_h))
+            raise RawtoolError(
+                f"{where}: w×h {size[0]:g}×{size[1]:g} is not {raw.name}'s {raw_w}×{raw_h} ({tags}) as stored "
+                + (
+                    "but turned by 90° with no EXIF Orientation saying which way; tag the JPEG or the raw frame "
+                    "(6: shown turned 90° clockwise, 8: anticlockwise)"
+                    if turned
+                    else "nor turned by an EXIF Orientation; re-export the poses for these images (uncropped)"
+                )
+            )
+        found.append({"fits": fits, "tag": tag, "raw_tag": raw_tag, "where": where, "tags": tags})
+    told = [next(iter(f["fits"])) for f in found if f is not None and len(f["fits"]) == 1]
+    prefer = "stored" if told.count("stored") > told.count("displayed") else "displayed"
+    out: list = []
+    for f in found:
+        if f is None:
+            out.append(None)
+            continue
+        seen = prefer if prefer in f["fits"] else next(iter(f["fits"]))
+        if f["fits"][seen] not in orientation.QUARTER_TURNS:
+            raise RawtoolError(
+                f"{f['where']}: its image is a mirror image of the raw frame's pixels ({f['tags']}); rawtool turns "
+                "cameras by rotations only: re-export the images unmirrored"
+            )
+        out.append({"turn": f["fits"][seen], "seen": seen, "tag": f["tag"], "raw_tag": f["raw_tag"]})
+    return out
+
+
+def transforms_orientation_reason(name: str, turns: list[dict | None], image_turned: int) -> str:
+    """The `orientation` decision's why for a shipped transforms.json: which cameras were turned
+    into their raw frames' pixel orientation, as what the tool saw, the tags seen."""
+    known = [t for t in turns if t is not None]
+    tags = sorted({(t["tag"], t["raw_tag"]) for t in known}, key=str)
+    seen = ", ".join(f"JPEG {'-' if a is None else a} / raw {b}" for a, b in tags) or "no raw frames"
+    turned = [t for t in known if t["turn"] != 1]
+    how = sorted({t["seen"] for t in turned})
+    images = (
+        f"; {image_turned} camera image(s) turned likewise in poses/images/ (the others linked there)"
+        if image_turned
+        else ""
+    )
+    if not turned:
+        return (
+            f"every {name} camera describes its raw frame's pixels as stored (Orientation tags: {seen}): "
+            f"read as it is{images}"
+        )
+    return (
+        f"{len(turned)} of {len(turns)} {name} camera(s) describe the image as {' or '.join(how)} "
+        f"(w×h of the raw frame turned; Orientation tags: {seen}): intrinsics, distortion and rotation about "
+        f"the optical axis turned into the raw frame's pixel orientation{images}"
+    )
 
 
 def _run_shipped(scene: Scene, cfg: PosesOptions) -> dict:
