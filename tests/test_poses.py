@@ -508,6 +508,38 @@ def _project(cam: dict, c2w, points):
     return np.stack([cam["fx"] * xd + cam["cx"], cam["fy"] * yd + cam["cy"]], axis=1)
 
 
+@pytest.mark.parametrize("code", [1, 3, 6, 8])
+def test_a_turned_camera_sees_points_where_the_turned_image_has_them(code):
+    """`turn_camera` by each rotation code: a point that the camera sees at raw pixel
+    coordinates (u, v) the turned camera sees where `exif_orient` moves (u, v) (the affine map
+    of pixel centres read off an index image turned by it), distortion included, to 1e-9 px;
+    mirror codes are refused."""
+    from rawtool.orientation import exif_orient, turn_camera
+
+    rng = np.random.default_rng(code)
+    W, H = 64, 48
+    cam = {"w": W, "h": H, "fx": 50.0, "fy": 55.0, "cx": 35.3, "cy": 21.9, "k1": 0.05, "k2": -0.01}
+    cam |= {"p1": 2e-3, "p2": -3e-3}
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = q * np.sign(np.linalg.det(q)), rng.normal(size=3)  # a rotation, det 1
+    local = np.c_[rng.uniform(-0.5, 0.5, (40, 2)), rng.uniform(2, 4, 40)]
+    points = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
+    turned, c2w_t = turn_camera(cam, c2w, code)
+    index = np.arange(W * H).reshape(H, W)
+    moved = exif_orient(index, code)
+    assert (turned["w"], turned["h"]) == moved.shape[::-1]
+    src = np.array([[0.5, 0.5], [1.5, 0.5], [0.5, 1.5]])  # pixel centres (u, v) of three raw pixels
+    dst = np.array([np.argwhere(moved == index[int(v), int(u)])[0][::-1] + 0.5 for u, v in src])
+    affine = np.linalg.solve(np.c_[src, np.ones(3)], dst)  # (u, v, 1) @ affine → turned (u, v)
+    uv, uvt = _project(cam, c2w, points), _project(turned, c2w_t, points)
+    assert ((uv > 0) & (uv < [W, H])).all(1).sum() > 20  # most points in view
+    np.testing.assert_allclose(uvt, np.c_[uv, np.ones(len(uv))] @ affine, atol=1e-9)
+    assert np.isclose(np.linalg.det(c2w_t[:3, :3]), 1) and np.allclose(c2w_t[:3, 2], c2w[:3, 2])
+    with pytest.raises(ValueError, match="mirror"):
+        turn_camera(cam, c2w, code + 1 if code != 8 else 7)
+
+
 def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientation(tiny_scene, tmp_path):
     """A phone capture mixing orientations (views 1 and 3 portrait: raw frames and JPEGs tagged
     Orientation 6, pixels in the sensor's landscape), posed by a tool that saw the images as
