@@ -508,6 +508,18 @@ def _project(cam: dict, c2w, points):
     return np.stack([cam["fx"] * xd + cam["cx"], cam["fy"] * yd + cam["cy"]], axis=1)
 
 
+def _pixel_map(code: int, W: int, H: int) -> np.ndarray:
+    """The affine map (3×3, homogeneous) of pixel coordinates (u, v) that `exif_orient(·, code)`
+    applies to a W×H image, read off an index image: where three pixel centres go."""
+    from rawtool.orientation import exif_orient
+
+    index = np.arange(W * H).reshape(H, W)
+    moved = exif_orient(index, code)
+    src = np.array([[0.5, 0.5], [1.5, 0.5], [0.5, 1.5]])
+    dst = np.array([np.argwhere(moved == index[int(v), int(u)])[0][::-1] + 0.5 for u, v in src])
+    return np.vstack([np.linalg.solve(np.c_[src, np.ones(3)], dst).T, [0, 0, 1]])
+
+
 @pytest.mark.parametrize("code", [1, 3, 6, 8])
 def test_a_turned_camera_sees_points_where_the_turned_image_has_them(code):
     """`turn_camera` by each rotation code: a point that the camera sees at raw pixel
@@ -526,50 +538,47 @@ def test_a_turned_camera_sees_points_where_the_turned_image_has_them(code):
     local = np.c_[rng.uniform(-0.5, 0.5, (40, 2)), rng.uniform(2, 4, 40)]
     points = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
     turned, c2w_t = turn_camera(cam, c2w, code)
-    index = np.arange(W * H).reshape(H, W)
-    moved = exif_orient(index, code)
-    assert (turned["w"], turned["h"]) == moved.shape[::-1]
-    src = np.array([[0.5, 0.5], [1.5, 0.5], [0.5, 1.5]])  # pixel centres (u, v) of three raw pixels
-    dst = np.array([np.argwhere(moved == index[int(v), int(u)])[0][::-1] + 0.5 for u, v in src])
-    affine = np.linalg.solve(np.c_[src, np.ones(3)], dst)  # (u, v, 1) @ affine → turned (u, v)
+    assert (turned["w"], turned["h"]) == exif_orient(np.zeros((H, W)), code).shape[::-1]
     uv, uvt = _project(cam, c2w, points), _project(turned, c2w_t, points)
     assert ((uv > 0) & (uv < [W, H])).all(1).sum() > 20  # most points in view
-    np.testing.assert_allclose(uvt, np.c_[uv, np.ones(len(uv))] @ affine, atol=1e-9)
+    np.testing.assert_allclose(uvt, np.c_[uv, np.ones(len(uv))] @ _pixel_map(code, W, H)[:2].T, atol=1e-9)
     assert np.isclose(np.linalg.det(c2w_t[:3, :3]), 1) and np.allclose(c2w_t[:3, 2], c2w[:3, 2])
     with pytest.raises(ValueError, match="mirror"):
         turn_camera(cam, c2w, code + 1 if code != 8 else 7)
 
 
-def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientation(tiny_scene, tmp_path):
-    """A phone capture mixing orientations (views 1 and 3 portrait: raw frames and JPEGs tagged
-    Orientation 6, pixels in the sensor's landscape), posed by a tool that saw the images as
-    displayed: those frames' cameras are 48×64, turned 90° clockwise, with their own intrinsics.
-    The export is made here by an independent formula (K' = A·K·Rᵀ with A the pixel map of
-    `np.rot90(·, -1)`, checked by projecting points onto an index image turned by
-    `exif_orient`); the import gives back the true raw-orientation cameras within 1e-6 and
-    projects points to the same raw pixels."""
+def test_transforms_json_of_turned_images_imports_in_the_raw_orientation(tiny_scene, tmp_path):
+    """A phone capture mixing orientations, posed by another tool: views 1 and 3 are portrait
+    shots (raw frames and JPEGs tagged Orientation 6, pixels in the sensor's landscape) that the
+    tool saw as displayed, so their cameras are 48×64 with their own intrinsics; view 2's JPEG
+    was turned anticlockwise and tagged 6 (it shows as its untagged raw frame) and the tool read
+    its stored pixels. The export is made here by an independent formula (K' = A·K·Rᵀ, A the
+    pixel map of `exif_orient` read off an index image, checked by projecting points); the
+    import gives back the true raw-orientation cameras within 1e-6, projects points to the same
+    raw pixels, and turns view 2's JPEG for `bounds`."""
     from conftest import copy_scene
 
-    from rawtool.io.images import read_frame
+    from rawtool.io.images import image_header, read_frame
     from rawtool.orientation import exif_orient
 
     scene = copy_scene(tiny_scene, tmp_path / "s")
-    portrait = ("view_001", "view_003")
-    for name in portrait:
-        set_dng_orientation(scene.raw_dir / f"{name}.dng", 6)
+    exported = {"view_001": 6, "view_002": 8, "view_003": 6}  # how the tool's image is the raw frame turned
+    for name in exported:
         jpg = scene.images_dir / f"{name}.jpg"
-        write_tagged_jpeg(jpg, read_frame(jpg), 6)
+        if name == "view_002":
+            write_tagged_jpeg(jpg, exif_orient(read_frame(jpg), 8), 6)
+        else:
+            set_dng_orientation(scene.raw_dir / f"{name}.dng", 6)
+            write_tagged_jpeg(jpg, read_frame(jpg), 6)
     truth = Cameras.from_synth_views(scene.synth_truth()["views"])
     W, H = truth.width, truth.height
     fx, fy, cx, cy = truth.intrinsics  # synth's: fx = fy, centred; moved so that a swap shows
     cam = {"fx": fx, "fy": 1.05 * fy, "cx": cx + 3.3, "cy": cy - 2.1, "k1": 0.05, "k2": -0.01, "p1": 2e-3, "p2": -3e-3}
     K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
-    A = np.array([[0, -1, H], [1, 0, 0], [0, 0, 1.0]])  # raw pixel (u, v) → displayed (H − v, u)
-    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # camera axes of the displayed image: x' = −y, y' = x
-    Kd = A @ K @ R.T
-    assert np.allclose(Kd, np.triu(Kd)) and Kd[0, 1] == 0 and (np.diag(Kd) > 0).all()
-    shown = {"fx": Kd[0, 0], "fy": Kd[1, 1], "cx": Kd[0, 2], "cy": Kd[1, 2], "k1": cam["k1"], "k2": cam["k2"]}
-    shown |= {"p1": cam["p2"], "p2": -cam["p1"]}  # x_d' = −y_d, y_d' = x_d, regrouped
+    # camera axes of the turned image (x', y') = (−y, x) for 6 (clockwise), (y, −x) for 8, and the
+    # tangential terms regrouped in them: p' = (p2, −p1), (−p2, p1)
+    axes = {6: np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]), 8: np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])}
+    tangential = {6: (cam["p2"], -cam["p1"]), 8: (-cam["p2"], cam["p1"])}
     gl = np.diag([1.0, -1, -1, 1])  # OpenCV ↔ OpenGL camera axes
     rng = np.random.default_rng(0)
     frames, points = [], {}
@@ -577,16 +586,17 @@ def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientat
         local = np.c_[rng.uniform(-0.3, 0.3, (6, 2)), rng.uniform(2, 4, 6)]
         points[name] = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
         frame = {"file_path": f"images/{name}.jpg", "transform_matrix": (c2w @ gl).tolist()}
-        if name in portrait:
+        if name in exported:
+            code, R = exported[name], axes[exported[name]]
+            A = _pixel_map(code, W, H)
+            Kd = A @ K @ R.T
+            assert np.allclose(Kd, np.triu(Kd)) and (np.diag(Kd) > 0).all()  # R is the camera's turn
+            shown = {"fx": Kd[0, 0], "fy": Kd[1, 1], "cx": Kd[0, 2], "cy": Kd[1, 2], "k1": cam["k1"], "k2": cam["k2"]}
+            shown |= dict(zip(("p1", "p2"), tangential[code]))
             c2w_d = c2w.copy()
             c2w_d[:3, :3] = c2w[:3, :3] @ R.T
             uv, uvd = _project(cam, c2w, points[name]), _project(shown, c2w_d, points[name])
-            np.testing.assert_allclose(uvd, (A[:2, :2] @ uv.T).T + A[:2, 2], atol=1e-9)
-            index = np.arange(W * H).reshape(H, W)
-            np.testing.assert_array_equal(
-                exif_orient(index, 6)[uvd[:, 1].astype(int), uvd[:, 0].astype(int)],
-                index[uv[:, 1].astype(int), uv[:, 0].astype(int)],
-            )
+            np.testing.assert_allclose(uvd, np.c_[uv, np.ones(len(uv))] @ A[:2].T, atol=1e-9)
             frame |= {"w": H, "h": W, "fl_x": shown["fx"], "fl_y": shown["fy"], "cx": shown["cx"], "cy": shown["cy"]}
             frame |= {k: shown[k] for k in ("k1", "k2", "p1", "p2")} | {"transform_matrix": (c2w_d @ gl).tolist()}
         frames.append(frame)
@@ -594,8 +604,10 @@ def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientat
     top |= {"cy": cam["cy"]} | {k: cam[k] for k in ("k1", "k2", "p1", "p2")}
     scene.transforms_json.write_text(json.dumps(top | {"frames": frames}))
     m = stage.run(scene, stage.PosesOptions(), progress=False)
-    assert m["decisions"]["orientation"]["value"] == {n: 8 for n in portrait}, m["decisions"]["orientation"]
-    assert "as displayed" in m["decisions"]["orientation"]["why"]
+    decision = m["decisions"]["orientation"]
+    assert decision["value"] == {"view_001": 8, "view_002": 6, "view_003": 8}, decision
+    why = decision["why"]
+    assert "3 of 4" in why and "as displayed or stored" in why and "1 camera image(s) turned into it" in why
     got = stage.PosesOutput.cameras(scene)
     assert got.names == truth.names and (got.width, got.height) == (W, H) and got.model == "OPENCV"
     np.testing.assert_allclose(got.intrinsics + got.distortion, tuple(cam.values()), atol=1e-6)
@@ -603,7 +615,9 @@ def test_transforms_json_of_displayed_portrait_shots_imports_in_the_raw_orientat
     terms = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"), got.intrinsics + got.distortion))
     for name, c2w_got, c2w in zip(got.names, got.c2w, truth.c2w):
         np.testing.assert_allclose(_project(terms, c2w_got, points[name]), _project(cam, c2w, points[name]), atol=1e-6)
-    assert not (scene.stage_dir("poses") / "images").exists()  # the JPEGs' pixels are the raw frames' already
+    files = {v["name"]: v["file"] for v in json.loads(scene.artifact("poses", "cameras").read_text())["views"]}
+    assert files["view_002"] == "poses/images/view_002.jpg" and files["view_001"] == "poses/images/view_001.jpg"
+    assert image_header(scene.root / files["view_002"])[:2] == (W, H)  # in the raw frame's orientation
 
 
 def test_transforms_json_sizes_no_turn_explains_are_one_line(tiny_scene, tmp_path):

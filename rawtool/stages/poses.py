@@ -509,7 +509,7 @@ def transforms_orientation_reason(name: str, turns: list[dict | None], image_tur
     turned = [t for t in known if t["turn"] != 1]
     how = sorted({t["seen"] for t in turned})
     images = (
-        f"; {image_turned} camera image(s) turned likewise in poses/images/ (the others linked there)"
+        f"; {image_turned} camera image(s) turned into it too, in poses/images/ (the others linked there)"
         if image_turned
         else ""
     )
