@@ -628,8 +628,8 @@ def test_transforms_json_sizes_no_turn_explains_are_one_line(tiny_scene, tmp_pat
     scene = copy_scene(tiny_scene, tmp_path / "s")
     frames = [{"file_path": f"images/view_00{i}.jpg", "transform_matrix": np.eye(4).tolist()} for i in range(4)]
     for size, needles in (
-        ((50, 50), ("frame 0 (images/view_000.jpg)", "w×h 50×50 is not view_000.dng's 64×48", "re-export")),
-        ((48, 64), ("w×h 48×64", "turned by 90° with no EXIF Orientation saying which way")),
+        ((50, 50), ("frame 0 (images/view_000.jpg)", "w×h 50×50 is neither view_000.dng's 64×48", "re-export")),
+        ((48, 64), ("w×h 48×64 is view_000.dng's 64×48", "turned by 90°, but no EXIF Orientation says which way")),
     ):
         obj = {"fl_x": 50.0, "w": size[0], "h": size[1], "frames": frames}
         scene.transforms_json.write_text(json.dumps(obj))

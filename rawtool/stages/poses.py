@@ -474,12 +474,13 @@ def transforms_turns(scene: Scene, path: Path, frames: list[dict], images: dict[
         if not fits:
             turned = _fits(size, 6, (raw_w, raw_h))
             raise RawtoolError(
-                f"{where}: w×h {size[0]:g}×{size[1]:g} is not {raw.name}'s {raw_w}×{raw_h} ({tags}) as stored "
+                f"{where}: w×h {size[0]:g}×{size[1]:g} is "
                 + (
-                    "but turned by 90° with no EXIF Orientation saying which way; tag the JPEG or the raw frame "
-                    "(6: shown turned 90° clockwise, 8: anticlockwise)"
+                    f"{raw.name}'s {raw_w}×{raw_h} ({tags}) turned by 90°, but no EXIF Orientation says which way; "
+                    "tag the JPEG or the raw frame (6: shown turned 90° clockwise, 8: anticlockwise)"
                     if turned
-                    else "nor turned by an EXIF Orientation; re-export the poses for these images (uncropped)"
+                    else f"neither {raw.name}'s {raw_w}×{raw_h} ({tags}) nor that turned by its EXIF Orientation; "
+                    "re-export the poses for these images (uncropped)"
                 )
             )
         found.append({"fits": fits, "tag": tag, "raw_tag": raw_tag, "where": where, "tags": tags})
