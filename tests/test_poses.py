@@ -496,6 +496,151 @@ def test_transforms_json_round_trip_and_bounds_by_triangulation(photos_scene, tm
     assert given["decisions"]["source"]["value"] == "--near/--far" and given["output"]["near"] == 1.5
 
 
+def _project(cam: dict, c2w, points):
+    """Pixels (u, v) of world points seen by an OpenCV camera (`cam`: fx, fy, cx, cy, k1, k2,
+    p1, p2; c2w in OpenCV axes): the model written out here, apart from rawtool's."""
+    p = (np.linalg.inv(c2w) @ np.c_[points, np.ones(len(points))].T)[:3]
+    x, y = p[0] / p[2], p[1] / p[2]
+    r2 = x * x + y * y
+    radial = 1 + cam["k1"] * r2 + cam["k2"] * r2 * r2
+    xd = x * radial + 2 * cam["p1"] * x * y + cam["p2"] * (r2 + 2 * x * x)
+    yd = y * radial + cam["p1"] * (r2 + 2 * y * y) + 2 * cam["p2"] * x * y
+    return np.stack([cam["fx"] * xd + cam["cx"], cam["fy"] * yd + cam["cy"]], axis=1)
+
+
+def _pixel_map(code: int, W: int, H: int) -> np.ndarray:
+    """The affine map (3×3, homogeneous) of pixel coordinates (u, v) that `exif_orient(·, code)`
+    applies to a W×H image, read off an index image: where three pixel centres go."""
+    from rawtool.orientation import exif_orient
+
+    index = np.arange(W * H).reshape(H, W)
+    moved = exif_orient(index, code)
+    src = np.array([[0.5, 0.5], [1.5, 0.5], [0.5, 1.5]])
+    dst = np.array([np.argwhere(moved == index[int(v), int(u)])[0][::-1] + 0.5 for u, v in src])
+    return np.vstack([np.linalg.solve(np.c_[src, np.ones(3)], dst).T, [0, 0, 1]])
+
+
+@pytest.mark.parametrize("code", [1, 3, 6, 8])
+def test_a_turned_camera_sees_points_where_the_turned_image_has_them(code):
+    """`turn_camera` by each rotation code: a point that the camera sees at raw pixel
+    coordinates (u, v) the turned camera sees where `exif_orient` moves (u, v) (the affine map
+    of pixel centres read off an index image turned by it), distortion included, to 1e-9 px;
+    mirror codes are refused."""
+    from rawtool.orientation import exif_orient, turn_camera
+
+    rng = np.random.default_rng(code)
+    W, H = 64, 48
+    cam = {"w": W, "h": H, "fx": 50.0, "fy": 55.0, "cx": 35.3, "cy": 21.9, "k1": 0.05, "k2": -0.01}
+    cam |= {"p1": 2e-3, "p2": -3e-3}
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    c2w = np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = q * np.sign(np.linalg.det(q)), rng.normal(size=3)  # a rotation, det 1
+    local = np.c_[rng.uniform(-0.5, 0.5, (40, 2)), rng.uniform(2, 4, 40)]
+    points = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
+    turned, c2w_t = turn_camera(cam, c2w, code)
+    assert (turned["w"], turned["h"]) == exif_orient(np.zeros((H, W)), code).shape[::-1]
+    uv, uvt = _project(cam, c2w, points), _project(turned, c2w_t, points)
+    assert ((uv > 0) & (uv < [W, H])).all(1).sum() > 20  # most points in view
+    np.testing.assert_allclose(uvt, np.c_[uv, np.ones(len(uv))] @ _pixel_map(code, W, H)[:2].T, atol=1e-9)
+    assert np.isclose(np.linalg.det(c2w_t[:3, :3]), 1) and np.allclose(c2w_t[:3, 2], c2w[:3, 2])
+    with pytest.raises(ValueError, match="mirror"):
+        turn_camera(cam, c2w, code + 1 if code != 8 else 7)
+
+
+def test_transforms_json_of_turned_images_imports_in_the_raw_orientation(tiny_scene, tmp_path):
+    """A phone capture mixing orientations, posed by another tool: views 1 and 3 are portrait
+    shots (raw frames and JPEGs tagged Orientation 6, pixels in the sensor's landscape) that the
+    tool saw as displayed, so their cameras are 48×64 with their own intrinsics; view 2's JPEG
+    was turned anticlockwise and tagged 6 (it shows as its untagged raw frame) and the tool read
+    its stored pixels. The export is made here by an independent formula (K' = A·K·Rᵀ, A the
+    pixel map of `exif_orient` read off an index image, checked by projecting points); the
+    import gives back the true raw-orientation cameras within 1e-6, projects points to the same
+    raw pixels, and turns view 2's JPEG for `bounds`."""
+    from conftest import copy_scene
+
+    from rawtool.io.images import image_header, read_frame
+    from rawtool.orientation import exif_orient
+
+    scene = copy_scene(tiny_scene, tmp_path / "s")
+    exported = {"view_001": 6, "view_002": 8, "view_003": 6}  # how the tool's image is the raw frame turned
+    for name in exported:
+        jpg = scene.images_dir / f"{name}.jpg"
+        if name == "view_002":
+            write_tagged_jpeg(jpg, exif_orient(read_frame(jpg), 8), 6)
+        else:
+            set_dng_orientation(scene.raw_dir / f"{name}.dng", 6)
+            write_tagged_jpeg(jpg, read_frame(jpg), 6)
+    truth = Cameras.from_synth_views(scene.synth_truth()["views"])
+    W, H = truth.width, truth.height
+    fx, fy, cx, cy = truth.intrinsics  # synth's: fx = fy, centred; moved so that a swap shows
+    cam = {"fx": fx, "fy": 1.05 * fy, "cx": cx + 3.3, "cy": cy - 2.1, "k1": 0.05, "k2": -0.01, "p1": 2e-3, "p2": -3e-3}
+    K = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+    # camera axes of the turned image (x', y') = (−y, x) for 6 (clockwise), (y, −x) for 8, and the
+    # tangential terms regrouped in them: p' = (p2, −p1), (−p2, p1)
+    axes = {6: np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]), 8: np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1.0]])}
+    tangential = {6: (cam["p2"], -cam["p1"]), 8: (-cam["p2"], cam["p1"])}
+    gl = np.diag([1.0, -1, -1, 1])  # OpenCV ↔ OpenGL camera axes
+    rng = np.random.default_rng(0)
+    frames, points = [], {}
+    for name, c2w in zip(truth.names, truth.c2w):
+        local = np.c_[rng.uniform(-0.3, 0.3, (6, 2)), rng.uniform(2, 4, 6)]
+        points[name] = (c2w[:3, :3] @ local.T).T + c2w[:3, 3]
+        frame = {"file_path": f"images/{name}.jpg", "transform_matrix": (c2w @ gl).tolist()}
+        if name in exported:
+            code, R = exported[name], axes[exported[name]]
+            A = _pixel_map(code, W, H)
+            Kd = A @ K @ R.T
+            assert np.allclose(Kd, np.triu(Kd)) and (np.diag(Kd) > 0).all()  # R is the camera's turn
+            shown = {"fx": Kd[0, 0], "fy": Kd[1, 1], "cx": Kd[0, 2], "cy": Kd[1, 2], "k1": cam["k1"], "k2": cam["k2"]}
+            shown |= dict(zip(("p1", "p2"), tangential[code]))
+            c2w_d = c2w.copy()
+            c2w_d[:3, :3] = c2w[:3, :3] @ R.T
+            uv, uvd = _project(cam, c2w, points[name]), _project(shown, c2w_d, points[name])
+            np.testing.assert_allclose(uvd, np.c_[uv, np.ones(len(uv))] @ A[:2].T, atol=1e-9)
+            frame |= {"w": H, "h": W, "fl_x": shown["fx"], "fl_y": shown["fy"], "cx": shown["cx"], "cy": shown["cy"]}
+            frame |= {k: shown[k] for k in ("k1", "k2", "p1", "p2")} | {"transform_matrix": (c2w_d @ gl).tolist()}
+        frames.append(frame)
+    top = {"camera_model": "OPENCV", "w": W, "h": H, "fl_x": cam["fx"], "fl_y": cam["fy"], "cx": cam["cx"]}
+    top |= {"cy": cam["cy"]} | {k: cam[k] for k in ("k1", "k2", "p1", "p2")}
+    scene.transforms_json.write_text(json.dumps(top | {"frames": frames}))
+    m = stage.run(scene, stage.PosesOptions(), progress=False)
+    decision = m["decisions"]["orientation"]
+    assert decision["value"] == {"view_001": 8, "view_002": 6, "view_003": 8}, decision
+    why = decision["why"]
+    assert "3 of 4" in why and "as displayed or stored" in why and "1 camera image(s) turned into it" in why
+    got = stage.PosesOutput.cameras(scene)
+    assert got.names == truth.names and (got.width, got.height) == (W, H) and got.model == "OPENCV"
+    np.testing.assert_allclose(got.intrinsics + got.distortion, tuple(cam.values()), atol=1e-6)
+    np.testing.assert_allclose(got.c2w, truth.c2w, atol=1e-6)
+    terms = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"), got.intrinsics + got.distortion))
+    for name, c2w_got, c2w in zip(got.names, got.c2w, truth.c2w):
+        np.testing.assert_allclose(_project(terms, c2w_got, points[name]), _project(cam, c2w, points[name]), atol=1e-6)
+    files = {v["name"]: v["file"] for v in json.loads(scene.artifact("poses", "cameras").read_text())["views"]}
+    assert files["view_002"] == "poses/images/view_002.jpg" and files["view_001"] == "poses/images/view_001.jpg"
+    assert image_header(scene.root / files["view_002"])[:2] == (W, H)  # in the raw frame's orientation
+
+
+def test_transforms_json_sizes_no_turn_explains_are_one_line(tiny_scene, tmp_path):
+    """A camera size that is neither the raw frame's nor its turn by an EXIF tag, one turned
+    90° with no tag saying which way, and a mirror-image tag: one line each, nothing written."""
+    from conftest import copy_scene
+
+    scene = copy_scene(tiny_scene, tmp_path / "s")
+    frames = [{"file_path": f"images/view_00{i}.jpg", "transform_matrix": np.eye(4).tolist()} for i in range(4)]
+    for size, needles in (
+        ((50, 50), ("frame 0 (images/view_000.jpg)", "w×h 50×50 is neither view_000.dng's 64×48", "re-export")),
+        ((48, 64), ("w×h 48×64 is view_000.dng's 64×48", "turned by 90°, but no EXIF Orientation says which way")),
+    ):
+        obj = {"fl_x": 50.0, "w": size[0], "h": size[1], "frames": frames}
+        scene.transforms_json.write_text(json.dumps(obj))
+        assert_one_line_error(run_cli("poses", scene.root), *needles)
+        assert_nothing_written(scene.root)
+    set_dng_orientation(scene.raw_dir / "view_000.dng", 2)
+    scene.transforms_json.write_text(json.dumps({"fl_x": 50.0, "w": 64, "h": 48, "frames": frames}))
+    assert_one_line_error(run_cli("poses", scene.root), "frame 0", "mirror image", "Orientation 2")
+    assert_nothing_written(scene.root)
+
+
 def test_instant_ngp_transforms_json_reads_its_angle_and_3x4_matrices(tmp_path):
     """instant-ngp's variant: camera_angle_x instead of fl_x, no camera_model (pinhole), 3×4
     matrices, file paths without an extension; bad ones are one line naming the file."""
