@@ -10,10 +10,10 @@ import math
 
 import torch
 
+from nerf.compiled import CpuCompiled
 from nerf.exposure import ExposureCorrection, expose
-from nerf.fields.interp import CpuCompiled
 from nerf.render import Rendered, composite, compositing_weights, log_transmittance, optical_thickness
-from nerf.sampling import OccupancyGrid, importance_cuts, pack, split_at, subdivide
+from nerf.sampling import OccupancyGrid, cell_index, importance_cuts, pack, split_at, subdivide
 
 # Samples whose weight is below this get no colour evaluation (TensoRF's `rayMarch_weight_thres`).
 COLOUR_WEIGHT_THRESHOLD = 1e-4
@@ -37,6 +37,31 @@ def midpoint_samples_eager(origins, dirs, u_start, u_end, valid, space, field):
 
 # Rendering's fine pass in one compiled loop (points, the density lookup, lengths).
 midpoint_samples = CpuCompiled(midpoint_samples_eager)
+
+
+def occupied_samples_eager(origins, dirs, u, space, occupied):
+    """Whether the samples `u` (B, S) of prepared rays lie in occupied cells of the grid
+    `occupied` (X, Y, Z) bool: (B, S) bool, False outside the cube."""
+    index, inside = cell_index(space.points((origins, dirs), u), occupied.shape)
+    return occupied.reshape(-1)[index] & inside
+
+
+def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field):
+    """Colour at the samples `index` (flat indices into the (B, K) samples) and the
+    composite of all (`render.composite`): rgb (B, 3), opacity (B,), depth (B,) in u."""
+    b, k = w.shape
+    colour = field.colour(points.reshape(-1, 3)[index], dirs[index // k])
+    rgb = torch.zeros(b * k, 3, dtype=colour.dtype, device=colour.device).index_put((index,), colour)
+    out = composite(w, rgb.reshape(b, k, 3), u_start, u_end, sigma, delta)
+    return out.rgb, out.opacity, out.depth
+
+
+# Rendering's colour lookups and compositing in one compiled loop (no gathers to flat samples and back).
+shade = CpuCompiled(shade_eager)
+
+
+# The coarse occupancy test in one compiled loop (points, cell index, lookup).
+occupied_samples = CpuCompiled(occupied_samples_eager)
 
 
 class RadianceModel(torch.nn.Module):
@@ -77,7 +102,7 @@ class RadianceModel(torch.nn.Module):
         samples crowd where the coarse pass found surfaces; a piece is reached when the start
         of its interval is (transmittance above TRANSMITTANCE_THRESHOLD)."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
-        order, valid = pack(self.occupancy.is_occupied(self.space.points(rays, u_mid)))
+        order, valid = pack(occupied_samples(*rays, u_mid, self.space, self.occupancy.occupied))
         u_start, u_end, valid = subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
         if not self.importance_samples or not valid.any():
             return u_start, u_end, valid, None
@@ -136,20 +161,19 @@ class RadianceModel(torch.nn.Module):
     def infer_rays(self, origins, dirs, ratio=None, shutter=None) -> Rendered:
         """`render_rays` without gradients at the intervals' midpoints, for rendering (under
         `torch.inference_mode`): the same samples, one density pass over the padded (B, K)
-        intervals fused in one loop (`midpoint_samples`: no gathers to flat samples and back);
-        equal to `render_rays` to float rounding."""
+        intervals fused in one loop (`midpoint_samples`: no gathers to flat samples and back),
+        then colour and compositing fused in another (`shade`); equal to `render_rays` to
+        float rounding."""
         rays = self.space.prepare(origins, dirs)
         u_start, u_end, valid, _ = self.fine_samples(rays, len(origins), origins.device)
         points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
-        needs_colour = w > COLOUR_WEIGHT_THRESHOLD  # never where not valid: σ = Δ = 0 there
-        ray_id = torch.nonzero(needs_colour)[:, 0]
-        colour = self.field.colour(points[needs_colour], dirs[ray_id])
-        rgb = torch.zeros(points.shape, device=origins.device).masked_scatter(needs_colour[..., None], colour)
-        out = composite(w, rgb, u_start, u_end, sigma, delta)
+        # never where not valid: σ = Δ = 0 there
+        needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]
+        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field)
         if ratio is not None:
-            out.rgb = expose(out.rgb, ratio, shutter, self.exposure)
-        return out
+            rgb = expose(rgb, ratio, shutter, self.exposure)
+        return Rendered(rgb, opacity, depth, w, u_start, u_end)
 
     @staticmethod
     def padded(x, valid):

@@ -16,7 +16,8 @@ Conventions: `gradients()` gathers every parameter's gradient for one step, the 
 
 import torch
 
-from nerf.fields.interp import CpuCompiled, splat_into
+from nerf.compiled import CpuCompiled
+from nerf.fields.interp import splat_into
 
 
 class RowGrad:

@@ -14,6 +14,8 @@ import math
 
 import torch
 
+from nerf.compiled import CpuCompiled
+
 
 def stratified(n_rays: int, n_samples: int, randomized: bool = True, generator=None, device="cpu"):
     """S equal intervals per ray covering [0, 1], and one point in each: uniformly random
@@ -86,13 +88,16 @@ def pack(keep):
 
     Returns `order` (B, K) column indices into S (K = the most samples any ray keeps) and
     `valid` (B, K) bool; entries past a ray's count are padding (valid False, order pointing
-    at that ray's last column). Sorting is stable, so samples keep their order along the ray.
+    at that ray's last column). Kept samples keep their order along the ray: each goes to the
+    place its running count gives (a scatter, not a sort).
     """
     count = keep.sum(-1)
     k = int(count.max()) if keep.numel() else 0
-    order = torch.argsort((~keep).to(torch.uint8), dim=-1, stable=True)[:, :k]
+    place = torch.where(keep, torch.cumsum(keep, -1) - 1, k)  # the dropped ones to a spare column k
+    columns = torch.arange(keep.shape[-1], device=keep.device).expand_as(keep)
+    order = torch.full((len(keep), k + 1), keep.shape[-1] - 1, device=keep.device).scatter_(1, place, columns)
     valid = torch.arange(k, device=keep.device)[None, :] < count[:, None]
-    return order, valid
+    return order[:, :k], valid
 
 
 def subdivide(order, valid, n_coarse: int, m: int):
@@ -113,39 +118,55 @@ def importance_cuts(u_start, u_end, valid, w, n: int, randomized: bool = True, g
     whose weights are all 0 is sampled uniformly over its kept length. Stratified (one uniform
     draw per 1/n of the CDF) when `randomized`, else at the strata's midpoints. Returns (B, n)
     sorted along each ray."""
-    length = (u_end - u_start) * valid
-    mass = w * valid + padding * length / length.sum(-1, keepdim=True).clamp_min(1e-12)
-    cdf = torch.cumsum(mass, -1)
-    cdf = cdf / cdf[:, -1:].clamp_min(1e-12)
     b = len(w)
     if randomized:
         offset = torch.rand(b, n, generator=generator).to(w.device)
     else:
         offset = torch.full((b, n), 0.5, device=w.device)
-    q = (torch.arange(n, device=w.device) + offset) / n
+    return inverse_cdf(u_start, u_end, valid, w, (torch.arange(n, device=w.device) + offset) / n, padding)
+
+
+def inverse_cdf_eager(u_start, u_end, valid, w, q, padding: float):
+    """The positions (B, n) where the CDF of `importance_cuts`' density reaches `q` (B, n)."""
+    length = (u_end - u_start) * valid
+    mass = w * valid + padding * length / length.sum(-1, keepdim=True).clamp_min(1e-12)
+    cdf = torch.cumsum(mass, -1)
+    cdf = cdf / cdf[:, -1:].clamp_min(1e-12)
     j = torch.searchsorted(cdf.contiguous(), q.contiguous(), right=True).clamp_max(w.shape[1] - 1)
     below = torch.where(j > 0, cdf.gather(1, (j - 1).clamp_min(0)), torch.zeros_like(q))
     frac = ((q - below) / (cdf.gather(1, j) - below).clamp_min(1e-12)).clamp(0, 1)
     return u_start.gather(1, j) + frac * (u_end.gather(1, j) - u_start.gather(1, j))
 
 
-def split_at(u_start, u_end, valid, cuts):
-    """The kept intervals (B, K) split at `cuts` (B, n), positions inside them: returns the
-    sub-intervals' u_start, u_end, valid and the index (into K) of the interval each lies in,
-    (B, ≤ K + n) each, sorted along each ray, with the
-    zero-length pieces and the gaps between non-adjacent kept intervals marked invalid (and
-    set to the empty interval [1, 1], as every padding entry)."""
+inverse_cdf = CpuCompiled(inverse_cdf_eager)
+
+
+def split_at_eager(u_start, u_end, valid, cuts):
+    """The kept intervals (B, K) split at `cuts` (B, n), positions inside them, sorted: returns
+    the pieces' u_start, u_end, valid and the index (into K) of the interval each lies in,
+    (B, K + n) each, sorted along each ray. Every interval start and every cut begins one
+    piece, which ends at the next of them or at its interval's end, whichever comes first;
+    the zero-length pieces (a cut on an interval's start or on another cut) and the padding
+    are marked invalid and set to the empty interval [1, 1]. The two sorted rows are merged
+    by counting (each element's place is its index plus how many of the other row precede
+    it), not sorted."""
     big = torch.finfo(u_start.dtype).max
-    ends = torch.where(valid, u_end, torch.full_like(u_end, big))
-    starts = torch.where(valid, u_start, torch.full_like(u_start, big))
-    edges = torch.sort(torch.cat([starts, ends, cuts], -1), -1).values
-    lo, hi = edges[:, :-1], edges[:, 1:]
-    # A piece is kept when its midpoint lies inside a kept interval (the one starting at or before it).
-    mid = 0.5 * (lo + hi)
-    owner = (torch.searchsorted(starts.contiguous(), mid.contiguous(), right=True) - 1).clamp_min(0)
-    inside = (mid >= starts.gather(1, owner)) & (mid < ends.gather(1, owner))
-    keep = inside & (hi > lo) & (hi < big)
-    order, kept = pack(keep)
-    one = torch.ones_like(kept, dtype=lo.dtype)  # padding: empty intervals at the far end, finite
-    lo, hi = torch.where(kept, lo.gather(1, order), one), torch.where(kept, hi.gather(1, order), one)
-    return lo, hi, kept, owner.gather(1, order)
+    starts = torch.where(valid, u_start, torch.full_like(u_start, big)).contiguous()
+    cuts = cuts.contiguous()
+    k, n = starts.shape[1], cuts.shape[1]
+    cut_owner = torch.searchsorted(starts, cuts, right=True) - 1  # the interval starting at or before each cut
+    start_place = torch.arange(k, device=cuts.device) + torch.searchsorted(cuts, starts)
+    cut_place = torch.arange(n, device=cuts.device) + cut_owner + 1
+    lo = torch.empty(len(starts), k + n, dtype=starts.dtype, device=starts.device)
+    lo = lo.scatter_(1, start_place, starts).scatter_(1, cut_place, cuts)
+    owner = torch.empty(lo.shape, dtype=torch.long, device=lo.device)
+    owner = owner.scatter_(1, start_place, torch.arange(k, device=lo.device).expand_as(starts))
+    owner = owner.scatter_(1, cut_place, cut_owner.clamp_min(0))
+    following = torch.cat([lo[:, 1:], torch.full_like(lo[:, :1], big)], 1)
+    hi = torch.minimum(following, u_end.gather(1, owner))
+    kept = valid.gather(1, owner) & (lo >= starts.gather(1, owner)) & (hi > lo)
+    one = torch.ones_like(lo)  # padding: empty intervals, finite
+    return torch.where(kept, lo, one), torch.where(kept, hi, one), kept, owner
+
+
+split_at = CpuCompiled(split_at_eager)

@@ -512,7 +512,7 @@ def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
 
 def warm_up(model: RadianceModel, data: TrainData, optimizer, device) -> None:
     """A forward and backward pass on a few rays before the clock starts, so that compiling the
-    CPU kernels (`interp.CpuCompiled`, tens of seconds on a loaded 2-core machine without a
+    CPU kernels (`compiled.CpuCompiled`, tens of seconds on a loaded 2-core machine without a
     warm inductor cache) is not counted as training time. Its own random stream; the
     gradients are dropped, so a run is the same with or without it."""
     generator = torch.Generator().manual_seed(0)

@@ -2,7 +2,16 @@
 
 import torch
 
-from nerf.sampling import OccupancyGrid, cell_index, importance_cuts, pack, split_at, stratified, subdivide
+from nerf.sampling import (
+    OccupancyGrid,
+    cell_index,
+    importance_cuts,
+    pack,
+    split_at,
+    split_at_eager,
+    stratified,
+    subdivide,
+)
 
 
 def test_stratified_intervals_cover_the_ray_and_hold_their_points():
@@ -104,6 +113,24 @@ def test_split_at_tiles_the_kept_intervals_exactly():
         coarse = (torch.tensor([0.5 * (x + y) for x, y in pieces]) * 16).floor().long()
         assert bool(keep[r][coarse].all())  # every piece lies in a kept coarse interval
         assert int(keep[r].sum()) <= len(pieces) <= int(keep[r].sum()) + 12 * bool(keep[r].any())
+
+
+def test_split_at_compiled_equals_eager_and_a_sort_of_the_edges():
+    """The compiled merge equals the eager one, and its kept pieces are those of the plain
+    definition: sort every start, end and cut, keep the non-empty pieces inside a kept interval."""
+    g = torch.Generator().manual_seed(2)
+    u0, u1, valid = kept_intervals(torch.rand(40, 16, generator=g) > 0.3)  # ends exact: k/16
+    cuts = importance_cuts(u0, u1, valid, torch.rand(u0.shape, generator=g) * valid, 9, generator=g)
+    cuts[0, :3] = u0[0, 0]  # cuts on an interval's start and on each other: zero-length pieces
+    fast, eager = split_at(u0, u1, valid, cuts), split_at_eager(u0, u1, valid, cuts)
+    for a, b in zip(fast, eager):
+        assert torch.equal(a, b)
+    a, b, kept, _ = fast
+    for r in range(len(u0)):
+        edges = sorted(set(u0[r][valid[r]].tolist() + u1[r][valid[r]].tolist() + cuts[r].tolist()))
+        inside = lambda m: any(x <= m < y for x, y in zip(u0[r][valid[r]].tolist(), u1[r][valid[r]].tolist()))  # noqa: E731
+        expected = [(x, y) for x, y in zip(edges, edges[1:]) if inside(0.5 * (x + y))]
+        assert list(zip(a[r][kept[r]].tolist(), b[r][kept[r]].tolist())) == expected
 
 
 class LineSpace:

@@ -25,10 +25,11 @@ in a (256, 256, 256) 3-channel one, where the gathers miss the cache), the same 
 bit. On CUDA, a gather and `index_add_`.
 """
 
-import os
 import warnings
 
 import torch
+
+from nerf.compiled import CpuCompiled
 
 
 def splat_eager(grad, weight, index, rows: int):
@@ -42,27 +43,6 @@ def splat_into_eager(buffer, grad, weight, index) -> None:
     """`splat_eager` added into an existing (rows, C) `buffer` in place (no zero-filled table)."""
     values = (grad[:, None, :] * weight[..., None]).reshape(-1, grad.shape[1])
     buffer.index_add_(0, index.reshape(-1), values)
-
-
-class CpuCompiled:
-    """`fn` compiled by TorchInductor when its first argument is a CPU tensor (fused loops;
-    dynamic shapes, compiled once per process); eager on other devices, and when compilation is
-    unavailable (no C++ compiler) or disabled (`NERF_COMPILE=0`)."""
-
-    def __init__(self, fn):
-        self.fn, self.compiled = fn, None
-        self.enabled = os.environ.get("NERF_COMPILE", "1") != "0"
-
-    def __call__(self, *args):
-        if not (self.enabled and args[0].device.type == "cpu"):
-            return self.fn(*args)
-        if self.compiled is None:
-            self.compiled = torch.compile(self.fn, dynamic=True)
-        try:
-            return self.compiled(*args)
-        except Exception:  # no C++ compiler, or an unsupported platform: stay correct, lose speed
-            self.enabled = False
-            return self.fn(*args)
 
 
 splat = CpuCompiled(splat_eager)
