@@ -4,7 +4,7 @@ Nothing else in rawtool knows a path inside a scene. A scene is one folder:
 
     raw/*.dng  raw/*.json        inputs as users have them (exiftool -json sidecars optional;
                                  CR2, NEF, ARW, CRW, RAF, … beside or instead of DNGs)
-    images/*.jpg                 camera JPEGs (optional)
+    images/*.jpg                 camera images (optional): JPEG, PNG, or a phone's HEIC/HEIF
     sparse/0/  poses_bounds.npy  poses shipped with a dataset (optional), or transforms.json
                                  (nerfstudio, instant-ngp: poses from another tool)
     <stage>/manifest.json        one folder per stage, with its artifacts beside the manifest
@@ -52,7 +52,10 @@ SCHEMA = 2  # 2: the stage's output record under `output`
 # Raw formats other than DNG, read through LibRaw (`rawtool.io.libraw`).
 LIBRAW_SUFFIXES = (".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw")
 RAW_SUFFIXES = (".dng",) + LIBRAW_SUFFIXES
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+# Camera images: those COLMAP reads, and phones' HEIC/HEIF (`rawtool.io.heic`), which it does not.
+COLMAP_SUFFIXES = (".jpg", ".jpeg", ".png")
+HEIF_SUFFIXES = (".heic", ".heif")
+IMAGE_SUFFIXES = COLMAP_SUFFIXES + HEIF_SUFFIXES
 
 # Artifact file names inside each stage's folder: the one place they are spelled.
 ARTIFACTS = {
@@ -77,7 +80,8 @@ ARTIFACTS = {
         "sparse": "sparse/0",
         "transforms": "transforms.json",
         "previews": "previews/{view}.jpg",
-        "images": "images/{file}",  # camera images turned into their raw frames' orientation
+        # camera images turned into their raw frames' orientation, or HEIC ones as JPEG ({file}: NAME.jpg)
+        "images": "images/{file}",
     },
     "bounds": {
         "bounds": "bounds.json",

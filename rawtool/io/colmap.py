@@ -62,8 +62,10 @@ def quiet_colmap(level: int = 3):
 def decoded_size(path: Path) -> tuple[int, int]:
     """(width, height) of an image that decodes without error. Decoders fill a truncated JPEG
     with grey and only flag it, so that flag is checked too: COLMAP would match the grey."""
-    from rawtool.io.images import decode_pixels, open_image
+    from rawtool.io.images import decode_pixels, is_heif, open_image, read_frame
 
+    if is_heif(path):  # COLMAP reads none: `rawtool poses` gives it JPEGs of them
+        return read_frame(path).shape[1::-1]
     inp = open_image(path)
     try:
         decode_pixels(inp, path, "uint8")

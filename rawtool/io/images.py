@@ -1,5 +1,6 @@
 """Image files through OpenImageIO: EXR (lossless float/half, with metadata), PNG, JPEG;
-MP4 through an ffmpeg executable when one is available.
+camera images in HEIC/HEIF through pillow-heif (`rawtool.io.heic`: OpenImageIO's wheel reads
+none); MP4 through an ffmpeg executable when one is available.
 
 Every writer is atomic (temp file beside the target, then rename). Arrays are H×W or H×W×C.
 """
@@ -14,7 +15,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from rawtool.errors import RawtoolError
-from rawtool.scene import atomic_path
+from rawtool.scene import HEIF_SUFFIXES, atomic_path
 
 ATTRIBUTE_PREFIX = "rawtool:"
 
@@ -112,9 +113,18 @@ def decode_pixels(inp, path, fmt: str = "float") -> np.ndarray:
     return np.asarray(pixels)
 
 
+def is_heif(path) -> bool:
+    """Whether a camera image is HEIC/HEIF (read through pillow-heif, and not by COLMAP)."""
+    return Path(path).suffix.lower() in HEIF_SUFFIXES
+
+
 def image_header(path) -> tuple[int, int, int]:
     """(width, height, EXIF orientation 1-8) of an image as stored, from its header alone
     (orientation 1 when the file has none)."""
+    if is_heif(path):
+        from rawtool.io.heic import heic_header
+
+        return heic_header(path)
     inp = open_image(path)
     try:
         spec = inp.spec()
@@ -125,7 +135,12 @@ def image_header(path) -> tuple[int, int, int]:
 
 
 def read_frame(path) -> np.ndarray:
-    """An 8-bit RGB image as written (H×W×3 uint8), e.g. a rendered PNG read back for a video."""
+    """An 8-bit RGB image as written (H×W×3 uint8), e.g. a rendered PNG read back for a video, or
+    a camera image as stored (HEIC/HEIF too)."""
+    if is_heif(path):
+        from rawtool.io.heic import read_heic
+
+        return read_heic(path)[0]
     inp = open_image(path)
     try:
         pixels = decode_pixels(inp, path, "uint8")
@@ -135,10 +150,12 @@ def read_frame(path) -> np.ndarray:
 
 
 def read_photo(path) -> np.ndarray:
-    """A photo (JPEG, PNG, any 8/16-bit image) as stored, not reoriented: H×W×3 float32 codes
-    in [0, 1] (display-encoded, as the file holds them). Grey images become three equal
+    """A photo (JPEG, PNG, HEIC, any 8/16-bit image) as stored, not reoriented: H×W×3 float32
+    codes in [0, 1] (display-encoded, as the file holds them). Grey images become three equal
     channels; an alpha channel is left out. One-line errors for files that do not decode
     fully (`decode_pixels`)."""
+    if is_heif(path):
+        return read_frame(path).astype(np.float32) / np.float32(255)
     inp = open_image(path)
     try:
         pixels = decode_pixels(inp, path, "float")

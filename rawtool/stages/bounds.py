@@ -33,7 +33,7 @@ from rawtool.declare import Options, Record, Stage, option
 from rawtool.errors import RawtoolError
 from rawtool.geometry import camera_depths, depth_bounds, detect_layout, normalisation
 from rawtool.io import colmap
-from rawtool.scene import ARTIFACTS, IMAGE_SUFFIXES, Scene, StageWriter, manifests_input, write_json_atomic
+from rawtool.scene import ARTIFACTS, COLMAP_SUFFIXES, Scene, StageWriter, manifests_input, write_json_atomic
 
 DEFAULT_PERCENTILES = (0.1, 99.9)
 TIGHT_PERCENTILES = (1.0, 99.0)
@@ -258,7 +258,7 @@ def _triangulated(scene: Scene, w: StageWriter, cameras: Cameras, cams: dict):
     bounds/sparse/0; a one-line error where the views have no camera images."""
     files = [scene.root / v["file"] for v in cams["views"]]
     folders = {f.parent for f in files}
-    if len(folders) != 1 or any(f.suffix.lower() not in IMAGE_SUFFIXES for f in files):
+    if len(folders) != 1 or any(f.suffix.lower() not in COLMAP_SUFFIXES for f in files):
         raise RawtoolError(
             f"{scene.artifact('poses', 'cameras')}: poses from {cams['source']} without 3D points, and no camera "
             "images (in one folder) to triangulate them from; pass --near and --far"

@@ -254,18 +254,21 @@ def orientation_reason(turns: dict[str, dict]) -> str:
 
 
 def _turned_images(w: StageWriter, files: list[Path], turns: dict[str, dict]) -> list[Path]:
-    """The images in their raw frames' pixel orientation: the originals when none needs a turn,
-    else all of them in poses/images/ (turned ones re-encoded, JPEG quality 95; the others
-    hard-linked, or copied where links fail)."""
-    from rawtool.io.images import read_frame, write_png
+    """The images as COLMAP can read them, in their raw frames' pixel orientation: the originals
+    when none needs a turn and none is HEIC/HEIF (which COLMAP does not read), else all of them
+    in poses/images/ (turned ones re-encoded, HEIC ones written as NAME.jpg, JPEG quality 95;
+    the others hard-linked, or copied where links fail). Records the `converted` decision."""
+    from rawtool.io.images import is_heif, read_frame, write_png
 
-    if all(t["turn"] == 1 for t in turns.values()):
+    converted = {f.name: f"{f.stem}.jpg" for f in files if is_heif(f)}
+    w.decide("converted", converted, converted_reason(len(files), converted))
+    if not converted and all(t["turn"] == 1 for t in turns.values()):
         return files
     out = []
     for f in files:
-        target = w.path("images", file=f.name)
+        target = w.path("images", file=converted.get(f.name, f.name))
         turn = turns[f.name]["turn"]
-        if turn == 1:
+        if turn == 1 and f.name not in converted:
             try:
                 os.link(f, target)
             except OSError:
@@ -275,6 +278,18 @@ def _turned_images(w: StageWriter, files: list[Path], turns: dict[str, dict]) ->
             (write_png if f.suffix.lower() == ".png" else write_jpeg)(target, pixels)
         out.append(target)
     return out
+
+
+def converted_reason(n_images: int, converted: dict[str, str]) -> str:
+    """The `converted` decision's why: which camera images COLMAP got as JPEG copies."""
+    if not converted:
+        return f"all {n_images} image(s) are JPEG/PNG, which COLMAP reads"
+    names = ", ".join(list(converted)[:8]) + (", …" if len(converted) > 8 else "")
+    return (
+        f"{len(converted)} of {n_images} image(s) are HEIC/HEIF ({names}), which COLMAP does not read: decoded "
+        "(pillow-heif) and written as JPEG (quality 95) into poses/images/, turned into their raw frames' "
+        "orientation where `orientation` says (the others linked there)"
+    )
 
 
 def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:

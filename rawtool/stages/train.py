@@ -210,14 +210,15 @@ def stage_name(mode: str) -> str:
 
 
 def camera_jpeg(scene: Scene, name: str, width: int, height: int) -> np.ndarray:
-    """The camera JPEG images/NAME.jpg as sRGB float32 H×W×3 for `--ldr-source jpeg`; one line
-    naming the file when it is missing or of another size than the raw frames."""
-    from rawtool.io.images import read_image
+    """The camera image images/NAME.jpg (or .png, .heic) as stored, sRGB float32 H×W×3 for
+    `--ldr-source jpeg`; one line naming the file when it is missing or of another size than
+    the raw frames."""
+    from rawtool.io.images import read_photo
 
     path = next((p for p in scene.image_files() if p.stem == name), None)
     if path is None:
         raise RawtoolError(f"{scene.images_dir / name}.jpg: no camera JPEG for this view; use --ldr-source pipeline")
-    rgb = read_image(path)[..., :3]
+    rgb = read_photo(path)
     if rgb.shape[:2] != (height, width):
         raise RawtoolError(
             f"{path}: {rgb.shape[1]}×{rgb.shape[0]}, the raw frames are {width}×{height}; "
