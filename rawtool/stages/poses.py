@@ -193,7 +193,7 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
     reads it)}. The raw frame is the one of the same stem, in any case. One-line errors for an
     image whose turned shape does not fit its raw frame's, or images of several sizes."""
     from rawtool.io.dng import read_layout
-    from rawtool.io.images import image_header
+    from rawtool.io.images import image_header, is_heif
 
     raws = {view_key(p.stem): p for p in scene.raw_files()}
     turns, sizes = {}, {}
@@ -208,9 +208,10 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
         turn = orientation.to_raw(tag, raw_tag)
         w, h = orientation.oriented_size(width, height, turn)
         if abs(w / h - raw_w / raw_h) > 0.01 * raw_w / raw_h:
+            kind = "HEIC" if is_heif(f) else "JPEG"
             raise RawtoolError(
-                f"{f}: {w}×{h} once turned into its raw frame's orientation (JPEG Orientation {tag}, "
-                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the JPEG was turned "
+                f"{f}: {w}×{h} once turned into its raw frame's orientation ({kind} Orientation {tag}, "
+                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the {kind} was turned "
                 "without an EXIF tag saying so; re-export it with its tag, or give the DNG its Orientation"
             )
         turns[f.name] = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
@@ -239,7 +240,7 @@ def unmatched_warning(scene: Scene, files: list[Path]) -> str | None:
 def orientation_reason(turns: dict[str, dict]) -> str:
     """The `orientation` decision's why: which images were turned, and the tags seen."""
     tags = sorted({(t["tag"], t["raw_tag"]) for t in turns.values()}, key=str)
-    seen = ", ".join(f"JPEG {a} / raw {'-' if b is None else b}" for a, b in tags)
+    seen = ", ".join(f"image {a} / raw {'-' if b is None else b}" for a, b in tags)
     turned = [n for n, t in turns.items() if t["turn"] != 1]
     if not turned:
         return (
