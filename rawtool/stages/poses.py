@@ -193,7 +193,7 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
     reads it)}. The raw frame is the one of the same stem, in any case. One-line errors for an
     image whose turned shape does not fit its raw frame's, or images of several sizes."""
     from rawtool.io.dng import read_layout
-    from rawtool.io.images import image_header
+    from rawtool.io.images import image_header, is_heif
 
     raws = {view_key(p.stem): p for p in scene.raw_files()}
     turns, sizes = {}, {}
@@ -208,9 +208,10 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
         turn = orientation.to_raw(tag, raw_tag)
         w, h = orientation.oriented_size(width, height, turn)
         if abs(w / h - raw_w / raw_h) > 0.01 * raw_w / raw_h:
+            kind = "HEIC" if is_heif(f) else "JPEG"
             raise RawtoolError(
-                f"{f}: {w}×{h} once turned into its raw frame's orientation (JPEG Orientation {tag}, "
-                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the JPEG was turned "
+                f"{f}: {w}×{h} once turned into its raw frame's orientation ({kind} Orientation {tag}, "
+                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the {kind} was turned "
                 "without an EXIF tag saying so; re-export it with its tag, or give the DNG its Orientation"
             )
         turns[f.name] = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
@@ -239,7 +240,7 @@ def unmatched_warning(scene: Scene, files: list[Path]) -> str | None:
 def orientation_reason(turns: dict[str, dict]) -> str:
     """The `orientation` decision's why: which images were turned, and the tags seen."""
     tags = sorted({(t["tag"], t["raw_tag"]) for t in turns.values()}, key=str)
-    seen = ", ".join(f"JPEG {a} / raw {'-' if b is None else b}" for a, b in tags)
+    seen = ", ".join(f"image {a} / raw {'-' if b is None else b}" for a, b in tags)
     turned = [n for n, t in turns.items() if t["turn"] != 1]
     if not turned:
         return (
@@ -254,18 +255,21 @@ def orientation_reason(turns: dict[str, dict]) -> str:
 
 
 def _turned_images(w: StageWriter, files: list[Path], turns: dict[str, dict]) -> list[Path]:
-    """The images in their raw frames' pixel orientation: the originals when none needs a turn,
-    else all of them in poses/images/ (turned ones re-encoded, JPEG quality 95; the others
-    hard-linked, or copied where links fail)."""
-    from rawtool.io.images import read_frame, write_png
+    """The images as COLMAP can read them, in their raw frames' pixel orientation: the originals
+    when none needs a turn and none is HEIC/HEIF (which COLMAP does not read), else all of them
+    in poses/images/ (turned ones re-encoded, HEIC ones written as NAME.jpg, JPEG quality 95;
+    the others hard-linked, or copied where links fail). Records the `converted` decision."""
+    from rawtool.io.images import is_heif, read_frame, write_png
 
-    if all(t["turn"] == 1 for t in turns.values()):
+    converted = {f.name: f"{f.stem}.jpg" for f in files if is_heif(f)}
+    w.decide("converted", converted, converted_reason(len(files), converted))
+    if not converted and all(t["turn"] == 1 for t in turns.values()):
         return files
     out = []
     for f in files:
-        target = w.path("images", file=f.name)
+        target = w.path("images", file=converted.get(f.name, f.name))
         turn = turns[f.name]["turn"]
-        if turn == 1:
+        if turn == 1 and f.name not in converted:
             try:
                 os.link(f, target)
             except OSError:
@@ -275,6 +279,18 @@ def _turned_images(w: StageWriter, files: list[Path], turns: dict[str, dict]) ->
             (write_png if f.suffix.lower() == ".png" else write_jpeg)(target, pixels)
         out.append(target)
     return out
+
+
+def converted_reason(n_images: int, converted: dict[str, str]) -> str:
+    """The `converted` decision's why: which camera images COLMAP got as JPEG copies."""
+    if not converted:
+        return f"all {n_images} image(s) are JPEG/PNG, which COLMAP reads"
+    names = ", ".join(list(converted)[:8]) + (", …" if len(converted) > 8 else "")
+    return (
+        f"{len(converted)} of {n_images} image(s) are HEIC/HEIF ({names}), which COLMAP does not read: decoded "
+        "(pillow-heif) and written as JPEG (quality 95) into poses/images/, turned into their raw frames' "
+        "orientation where `orientation` says (the others linked there)"
+    )
 
 
 def _make_previews(scene: Scene, w: StageWriter, progress: bool) -> list[Path]:
