@@ -7,12 +7,16 @@ Every stage runs as `python -m rawtool STAGE` in its own process, as a user runs
 the script prints wall seconds, peak resident memory (the process's own, from wait4), the bytes
 the stage wrote (its folder), and for `train` the seconds from launch to its first training step
 (launch → the first metrics row, less the training seconds that row reports) and for `render`
-the rays per second (one held-out view at full size). It then checks the issue's goals: peak
+the rays per second (one held-out view at full size), and for `path` the camera path the
+issue asks for (`render --path auto --downscale 2 --frames N`: a spiral forward-facing, an
+ellipse around a 360° scene) with its seconds per frame, the MP4's size when an encoder is
+present, and the time 60 frames take at that rate. It then checks the issue's goals: peak
 RSS ≤ 6 GiB in every stage, a 12 MP view rendered in ≤ 3 minutes, train's first step within
 30 s of launch.
 
     python benchmarks/full_size.py [--photos DIR] [--views N] [--budget 120] [--root DIR]
                                    [--max-image-size 1600] [--threads N] [--stages train,render]
+                                   [--path-frames 60]
 
 `--stages` runs only those stages on the scene `--root` already holds (e.g. `train,render` to
 measure those two again after a change), and checks the goals of the stages it ran.
@@ -32,7 +36,7 @@ import time
 from pathlib import Path
 
 GIB = 1 << 30
-STAGES = ("synth", "ingest", "poses", "bounds", "train", "render")
+STAGES = ("synth", "ingest", "poses", "bounds", "train", "render", "path")
 DEFAULT_PHOTOS = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "monstree"
 
 
@@ -76,6 +80,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="OMP/torch threads (default: all CPUs).")
     ap.add_argument("--root", type=Path, default=None, help="Keep the scene here (default: a temp folder).")
     ap.add_argument("--stages", default=",".join(STAGES), help="Run only these stages (of a --root scene).")
+    ap.add_argument("--path-frames", type=int, default=60, help="Frames of the 2× downscaled camera path.")
     args = ap.parse_args()
     stages = args.stages.split(",")
     if set(stages) - set(STAGES):
@@ -116,6 +121,15 @@ def main() -> None:
             r["rays_per_s"] = render["figures"]["rays_per_s"]
             r["render_s"] = render["timings"]["render_s"]
             rows.append(r)
+        if "path" in stages:
+            r = run_stage(["render", s, "--path", "auto", "--downscale", "2", "--frames", str(args.path_frames)], env)
+            r.update(stage="path", bytes=folder_bytes(scene / "render"))
+            render = json.loads((scene / "render" / "manifest.json").read_text())
+            r["rays_per_s"] = render["figures"]["rays_per_s"]
+            r["render_s"] = render["timings"]["render_s"]
+            r["size"] = (render["figures"]["width"], render["figures"]["height"])
+            r["video"] = render["decisions"]["video"]["value"]
+            rows.append(r)
         figures = {k: figures_of(scene, k) for k in ("ingest", "poses", "train")}
     finally:
         if tmp:
@@ -135,6 +149,12 @@ def main() -> None:
             notes = f"first step {r['first_step_s']:.1f} s after launch"
         if r["stage"] == "render":
             notes = f"one {ingest['width']}×{ingest['height']} view: {r['render_s']:.1f} s, {r['rays_per_s']:,} rays/s"
+        if r["stage"] == "path":
+            per = r["render_s"] / args.path_frames
+            notes = (
+                f"{args.path_frames} frames of {r['size'][0]}×{r['size'][1]}: {per:.1f} s each, "
+                f"{r['rays_per_s']:,} rays/s (60 frames: {60 * per / 60:.1f} min), video {r['video'] or 'none'}"
+            )
         print(f"{r['stage']:8s} {r['wall_s']:8.1f} {r['peak_rss'] / GIB:13.2f} {r['bytes'] / (1 << 20):12.1f}  {notes}")
     peak = max(r["peak_rss"] for r in rows)
     rendered = next((r["render_s"] for r in rows if r["stage"] == "render"), None)

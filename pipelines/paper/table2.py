@@ -151,10 +151,11 @@ def scores(pred_srgb, truth_srgb, masks) -> dict:
 
 
 def train_one(
-    method, targets, cams, train_idx, test_idx, truth_srgb, masks, raw_to_rgb, white, gain, steps, out_dir, bounds
+    method, targets, cams, train_idx, test_idx, truth_srgb, masks, raw_to_rgb, white, gain, steps, out_dir, bounds, snr
 ):
     """Train one model; returns (held-out sRGB renders, its metrics rows). `bounds`: ("forward"
-    or "360", near, far)."""
+    or "360", near, far); `snr` the raw data's signal to noise (None: clean), which sizes the
+    field as `rawtool train` does (`trainer.field_size`)."""
     import torch
 
     from nerf import trainer
@@ -170,7 +171,7 @@ def train_one(
     raw = method == "RawNeRF"
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)
-    cfg = trainer.sized(cfg, *trainer.field_size(space, cams.width, cams.height, None))
+    cfg = trainer.sized(cfg, *trainer.field_size(space, cams.width, cams.height, snr))
     cfg = replace(cfg, **trainer.sampling_for(space))
 
     def display(model, i):
@@ -198,6 +199,7 @@ def panel(images: list, path: Path) -> None:
 def main(argv: list[str]) -> int:
 
     from rawtool.raw.noise import noise_profile
+    from rawtool.stages.train import signal_to_noise
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="paper scale: 160 views of 400×400, every shutter, 20000 steps")
@@ -246,6 +248,7 @@ def main(argv: list[str]) -> int:
             else np.stack([noisy_view(c, gain, shot, read, 1000 + k) for k, c in enumerate(clean)])
         )
         noisy_srgb = np.stack([srgb(linear[i] / gain, raw_to_rgb, white) for i in range(len(names))])
+        snr = None if math.isinf(t) else signal_to_noise(linear[train_idx].mean(), (shot, read))
         if not math.isinf(t):
             results[("noisy input", label)] = scores(noisy_srgb[test_idx], truth, test_masks)
         for method, targets in (("LDR NeRF", noisy_srgb), ("RawNeRF", linear)):
@@ -264,6 +267,7 @@ def main(argv: list[str]) -> int:
                 steps,
                 out / "runs" / f"{method.replace(' ', '_')}_{label.replace('/', '-')}",
                 bounds,
+                snr,
             )
             s = scores(renders, truth, test_masks)
             s.update(seconds=result.wall_s, stage_s=time.perf_counter() - t0, skipped=result.skipped_steps)
