@@ -168,8 +168,7 @@ class RadianceModel(torch.nn.Module):
         u_start, u_end, valid, _ = self.fine_samples(rays, len(origins), origins.device)
         points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
-        # never where not valid: σ = Δ = 0 there
-        needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]
+        needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]  # never padding: σ = Δ = 0
         rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field)
         if ratio is not None:
             rgb = expose(rgb, ratio, shutter, self.exposure)
