@@ -510,13 +510,18 @@ def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
     }
 
 
+WARM_UP_RAYS = 61
+
+
 def warm_up(model: RadianceModel, data: TrainData, optimizer, device) -> None:
     """A forward and backward pass on a few rays before the clock starts, so that compiling the
     CPU kernels (`compiled.CpuCompiled`, tens of seconds on a loaded 2-core machine without a
     warm inductor cache) is not counted as training time. Its own random stream; the
-    gradients are dropped, so a run is the same with or without it."""
+    gradients are dropped, so a run is the same with or without it. WARM_UP_RAYS is a prime,
+    a size no grid or sample count has: the compiler unifies equal sizes (64 rays and a 64³
+    occupancy grid), and the first real batch would then compile again on the clock."""
     generator = torch.Generator().manual_seed(0)
-    origins, dirs, _, _, ratio, shutter = sample_batch(data, 64, generator, device)
+    origins, dirs, _, _, ratio, shutter = sample_batch(data, WARM_UP_RAYS, generator, device)
     out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=generator)
     if out.rgb.requires_grad:
         out.rgb.sum().backward()
