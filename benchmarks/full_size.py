@@ -9,8 +9,8 @@ the stage wrote (its folder), and for `train` the seconds from launch to its fir
 (launch → the first metrics row, less the training seconds that row reports) and for `render`
 the rays per second (one held-out view at full size), and for `path` the camera path the
 issue asks for (`render --path auto --downscale 2 --frames N`: a spiral forward-facing, an
-ellipse around a 360° scene) with its seconds per frame, the MP4's size when an encoder is
-present, and the time 60 frames take at that rate. It then checks the issue's goals: peak
+ellipse around a 360° scene) with its seconds per frame, the MP4 encoder used (none without
+one), and the time 60 frames take at that rate. It then checks the issue's goals: peak
 RSS ≤ 6 GiB in every stage, a 12 MP view rendered in ≤ 3 minutes, train's first step within
 30 s of launch.
 
