@@ -13,7 +13,7 @@ import torch
 from nerf.compiled import CpuCompiled
 from nerf.exposure import ExposureCorrection, expose
 from nerf.render import Rendered, composite, compositing_weights, log_transmittance, optical_thickness
-from nerf.sampling import OccupancyGrid, cell_index, importance_cuts, pack, split_at, subdivide
+from nerf.sampling import OccupancyGrid, importance_cuts, occupied_at, pack, split_at, subdivide
 
 # Samples whose weight is below this get no colour evaluation (TensoRF's `rayMarch_weight_thres`).
 COLOUR_WEIGHT_THRESHOLD = 1e-4
@@ -42,8 +42,7 @@ midpoint_samples = CpuCompiled(midpoint_samples_eager)
 def occupied_samples_eager(origins, dirs, u, space, occupied):
     """Whether the samples `u` (B, S) of prepared rays lie in occupied cells of the grid
     `occupied` (X, Y, Z) bool: (B, S) bool, False outside the cube."""
-    index, inside = cell_index(space.points((origins, dirs), u), occupied.shape)
-    return occupied.reshape(-1)[index] & inside
+    return occupied_at(occupied, space.points((origins, dirs), u))
 
 
 def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field):

@@ -79,8 +79,14 @@ class OccupancyGrid(torch.nn.Module):
         culling update every cell is, and only the cube test is made)."""
         if bool(self.occupied.all()):
             return (points.abs() <= 1).all(-1)
-        index, inside = cell_index(points, self.resolution)
-        return self.occupied.reshape(-1)[index] & inside
+        return occupied_at(self.occupied, points)
+
+
+def occupied_at(occupied, points):
+    """(…,) bool: the point lies in an occupied cell of the grid `occupied` (X, Y, Z) bool;
+    False outside the cube. Pure (no shortcut on the grid's values), so it compiles."""
+    index, inside = cell_index(points, occupied.shape)
+    return occupied.reshape(-1)[index] & inside
 
 
 def pack(keep):
