@@ -7,7 +7,8 @@ import torch
 
 class CpuCompiled:
     """`fn` compiled by TorchInductor when its first argument is a CPU tensor (fused loops;
-    dynamic shapes, compiled once per process); eager on other devices, and when compilation is
+    dynamic shapes, parameters' included, so that a grown grid does not compile it again;
+    compiled once per process); eager on other devices, and when compilation is
     unavailable (no C++ compiler) or disabled (`NERF_COMPILE=0`)."""
 
     def __init__(self, fn):
@@ -20,7 +21,8 @@ class CpuCompiled:
         if self.compiled is None:
             self.compiled = torch.compile(self.fn, dynamic=True)
         try:
-            return self.compiled(*args)
+            with torch._dynamo.config.patch(force_parameter_static_shapes=False):  # grids grow
+                return self.compiled(*args)
         except Exception:  # no C++ compiler, or an unsupported platform: stay correct, lose speed
             self.enabled = False
             return self.fn(*args)

@@ -48,6 +48,7 @@ def joined(device: str):
     dist.init_process_group("nccl" if device == "cuda" else "gloo")
     try:
         yield rank_and_world()
+        dist.barrier()  # on a normal exit, no rank tears the group down while another still uses it
     finally:
         dist.destroy_process_group()
 

@@ -101,7 +101,9 @@ class RadianceModel(torch.nn.Module):
         samples crowd where the coarse pass found surfaces; a piece is reached when the start
         of its interval is (transmittance above TRANSMITTANCE_THRESHOLD)."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
-        order, valid = pack(occupied_samples(*rays, u_mid, self.space, self.occupancy.occupied))
+        with torch.no_grad():  # one compiled graph for training and rendering (grad mode is one of its guards)
+            hit = occupied_samples(*rays, u_mid, self.space, self.occupancy.occupied)
+        order, valid = pack(hit)
         u_start, u_end, valid = subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
         if not self.importance_samples or not valid.any():
             return u_start, u_end, valid, None

@@ -15,6 +15,9 @@ class GridFeatures(torch.nn.Module):
         self.resolution = tuple(int(r) for r in resolution)
         n = self.resolution[0] * self.resolution[1] * self.resolution[2]
         self.table = torch.nn.Parameter(init_scale * torch.randn(n, components, generator=generator))
+        # The vertex counts as a tensor for compiled loops: a value read at run time, so that a
+        # grown grid does not compile them again (Python ints on a module are traced as constants).
+        self.register_buffer("vertices", torch.tensor(self.resolution), persistent=False)
 
     @property
     def volumes(self) -> list[tuple[int, tuple]]:
@@ -27,9 +30,9 @@ class GridFeatures(torch.nn.Module):
 
     def forward(self, points):
         if torch.compiler.is_compiling():  # traced into a compiled render loop (`model.midpoint_samples`)
-            return trilinear_eager(self.table, points, *self.resolution)
+            return trilinear_eager(self.table, points, *self.vertices)
         if torch.is_inference_mode_enabled():  # rendering: no gradient, one fused loop
-            return trilinear(self.table, points, *self.resolution)
+            return trilinear(self.table, points, *self.vertices)
         index, weight = volume_lookup(points, self.resolution)
         return interpolate(self.table, index, weight)
 
@@ -42,3 +45,4 @@ class GridFeatures(torch.nn.Module):
         resolution = tuple(int(r) for r in resolution)
         self.table = torch.nn.Parameter(resample_volume(self.table, self.resolution, resolution))
         self.resolution = resolution
+        self.vertices = torch.tensor(resolution, device=self.table.device)
