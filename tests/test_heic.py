@@ -150,3 +150,36 @@ def test_a_corrupt_heic_is_one_line(photos_scene, tmp_path):
         r = run_cli("poses", scene.root)
         assert_one_line_error(r, "view_005.heic: unreadable HEIC/HEIF image", "copy it from the phone again")
         assert_nothing_written(scene.root)
+
+
+def test_synth_unprocesses_heic_photos_as_shown(tmp_path):
+    """`synth --from-photos` on a phone's HEIC photos, one tagged Orientation 6: each view is
+    the photo as shown (turned by its tag), its ground truth that photo unprocessed (eq. 21's
+    inverse, then sRGB → camera RGB at the preset's brightness), computed here from pillow-heif's
+    own Pillow plugin, which applies the turn itself."""
+    import pillow_heif
+    from PIL import Image
+
+    from rawtool.io.images import read_exr
+    from rawtool.orientation import inverse
+    from rawtool.raw.colour import neutral_for_d65, rgb_to_raw_matrix
+    from rawtool.scene import Scene
+    from rawtool.stages import synth
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i, tag in enumerate((1, 6, 1)):
+        write_heic(folder / f"IMG_{i}.HEIC", exif_orient(smooth_image(48, 64, seed=i), inverse(tag)), tag)
+    scene = Scene(tmp_path / "s")
+    synth.run(scene, synth.SynthOptions(from_photos=folder, noise=False), progress=False)
+    m = scene.read_manifest("synth")
+    assert [p["orientation"] for p in m["decisions"]["source_photos"]["value"]["photos"]] == [1, 6, 1]
+    assert m["decisions"]["images"]["value"] == {"copied": 0, "re_encoded": 3}  # HEIC → images/NAME.jpg
+    to_raw = rgb_to_raw_matrix(synth.COLOR_MATRIX_D65, neutral_for_d65(synth.COLOR_MATRIX_D65))
+    pillow_heif.register_heif_opener()
+    for view in json.loads(scene.artifact("synth", "cameras").read_text())["views"]:
+        shown = np.asarray(Image.open(folder / view["photo"]).convert("RGB")) / 255.0
+        linear = np.where(shown <= 0.04045, shown / 12.92, ((shown + 0.055) / 1.055) ** 2.4)
+        gt, _ = read_exr(scene.artifact("synth", "linear", view=view["name"]))
+        np.testing.assert_allclose(gt, linear @ to_raw.T * view["exposure_scale"], atol=2e-6)
+        assert image_header(scene.images_dir / f"{view['name']}.jpg")[:2] == (64, 48)

@@ -290,7 +290,7 @@ def test_bad_photo_folders(tmp_path, photos):
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "notes.txt").write_text("no photos here")
-    assert_one_line_error(run_cli("synth", s, "--from-photos", empty), "empty", "no JPEG or PNG photos")
+    assert_one_line_error(run_cli("synth", s, "--from-photos", empty), "empty", "no JPEG, PNG or HEIC photos")
     assert_one_line_error(run_cli("synth", s, "--from-photos", tmp_path / "nowhere"), "nowhere", "not a folder")
     assert_one_line_error(run_cli("synth", s, "--from-photos", photos, "--views", 9), "--views 9", "at most 4")
     assert_nothing_written(s)

@@ -33,7 +33,7 @@ from rawtool.progress import progress as progress_bar
 from rawtool.raw.cfa import parse_cfa
 from rawtool.raw.noise import gaussian_blur, noise_profile
 from rawtool.raw.tonemap import linear_rgb, tonemap
-from rawtool.scene import Scene, StageWriter, sha256_file, write_json_atomic
+from rawtool.scene import HEIF_SUFFIXES, Scene, StageWriter, sha256_file, write_json_atomic
 from rawtool.synth.render import render_view
 from rawtool.synth.unprocess import (
     Sensor,
@@ -93,7 +93,7 @@ PRESETS = {
 }
 _PRESET = "the preset's"
 ORIENTATIONS = ("exif", "stored")
-PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
+PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", *HEIF_SUFFIXES)  # HEIC/HEIF: phones' photos, through pillow-heif
 C2W_CONVENTION = (
     "c2w is camera-to-world, OpenCV axes (+x right, +y down, +z forward); pixel centres at (i + 0.5, j + 0.5)"
 )
@@ -166,7 +166,7 @@ class SynthOptions(Options):
     force: bool = option(False, "Replace raw/ and images/ if the folder has them.")
     from_photos: Path | None = option(
         None,
-        "Unprocess a folder of photos (JPEG/PNG, Brooks et al. 2019) instead of rendering a procedural scene: "
+        "Unprocess a folder of photos (JPEG/PNG/HEIC, Brooks et al. 2019) instead of rendering a procedural scene: "
         "one view per photo, with ground truth but no true geometry; the preset and options set the sensor.",
         metavar="DIR",
     )
@@ -459,15 +459,15 @@ def photo_view_name(path: Path) -> str:
 
 
 def find_photos(folder: Path, views: int | None, orientation: str) -> tuple[list[Photo], int]:
-    """(the photos to unprocess, the folder's photo count): the JPEG/PNG files of `folder` in name
+    """(the photos to unprocess, the folder's photo count): the JPEG/PNG/HEIC files of `folder` in name
     order (`views` of them spread evenly), checked from their headers: distinct view names and
     one size once oriented. One-line errors naming the file and the fix."""
     if not folder.is_dir():
-        raise RawtoolError(f"{folder}: not a folder; --from-photos takes a folder of JPEG/PNG photos")
+        raise RawtoolError(f"{folder}: not a folder; --from-photos takes a folder of JPEG/PNG/HEIC photos")
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)
     if not files:
         raise RawtoolError(
-            f"{folder}: no JPEG or PNG photos (*.jpg, *.jpeg, *.png); give --from-photos the folder that holds them"
+            f"{folder}: no JPEG, PNG or HEIC photos (*.jpg, *.jpeg, *.png, *.heic, *.heif); give --from-photos the folder that holds them"
         )
     total = len(files)
     if views is not None:
