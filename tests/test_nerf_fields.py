@@ -92,6 +92,30 @@ def test_fused_trilinear_equals_the_csr_lookup():
     torch.testing.assert_close(fused, grid(p).detach(), rtol=1e-6, atol=1e-6)
 
 
+def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
+    """A render loop that traces the grid in (as `model.midpoint_samples` does) compiles once
+    for every resolution: the vertex counts reach it as a tensor, not as constants, and the
+    table's shape is dynamic; its values stay the eager lookup's after each growth."""
+    import torch._dynamo.utils as dynamo_utils
+
+    from nerf.compiled import CpuCompiled
+
+    density = CpuCompiled(lambda points, field: field.density(points))
+    field = make_field((6, 5, 4), density="grid", colour="grid", colour_components=3)
+    p = torch.rand(500, 3) * 2 - 1
+    compiles = []
+    for res in [(6, 5, 4), (11, 9, 7), (20, 17, 13)]:
+        field.grow(res)
+        with torch.inference_mode():
+            fused = density(p, field)
+        compiles.append(len(dynamo_utils.get_compilation_metrics()))
+        with torch.no_grad():
+            torch.testing.assert_close(fused, field.density(p), rtol=1e-5, atol=1e-5)
+    if not density.enabled:
+        pytest.skip("no compiler here (NERF_COMPILE=0 or none installed): the eager path ran")
+    assert compiles[1] == compiles[2] == compiles[0], compiles
+
+
 def test_resampling_is_exact_for_linear_functions():
     a, b = torch.meshgrid(torch.linspace(-1, 1, 5), torch.linspace(-1, 1, 4), indexing="ij")
     plane = (2 * a + 3 * b + 1).T.reshape(-1, 1)  # row i_b * n_a + i_a
