@@ -20,6 +20,7 @@ from nerf.fields.interp import (
     trilinear,
     trilinear_eager,
     volume_lookup,
+    volume_lookup_eager,
 )
 
 
@@ -40,9 +41,10 @@ def test_volume_lookup_matches_grid_sample():
     volume = torch.randn(1, c, *res)  # (X, Y, Z) storage; grid_sample's (x, y, z) index (W, H, D) = (Z, Y, X)
     table = volume[0].reshape(c, -1).T.contiguous()
     p = torch.rand(300, 3) * 2 - 1
-    index, weight = volume_lookup(p, res)
     expected = F.grid_sample(volume, p.flip(-1).view(1, -1, 1, 1, 3), align_corners=True).view(c, -1).T
-    torch.testing.assert_close(interpolate(table, index, weight), expected, rtol=1e-5, atol=1e-5)
+    for lookup in (volume_lookup, volume_lookup_eager):  # compiled (where a compiler is) and eager
+        index, weight = lookup(p, res)
+        torch.testing.assert_close(interpolate(table, index, weight), expected, rtol=1e-5, atol=1e-5)
 
 
 def test_lookups_clamp_points_outside_and_weights_sum_to_one():
@@ -100,7 +102,10 @@ def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
 
     from nerf.compiled import CpuCompiled
 
-    density = CpuCompiled(lambda points, field: field.density(points))
+    def render_loop(points, field):
+        return field.density(points)
+
+    density = CpuCompiled(render_loop)
     field = make_field((6, 5, 4), density="grid", colour="grid", colour_components=3)
     p = torch.rand(500, 3) * 2 - 1
     compiles = []
@@ -108,12 +113,12 @@ def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
         field.grow(res)
         with torch.inference_mode():
             fused = density(p, field)
-        compiles.append(len(dynamo_utils.get_compilation_metrics()))
+        compiles.append(sum(m.co_name == "render_loop" for m in dynamo_utils.get_compilation_metrics()))
         with torch.no_grad():
             torch.testing.assert_close(fused, field.density(p), rtol=1e-5, atol=1e-5)
     if not density.enabled:
         pytest.skip("no compiler here (NERF_COMPILE=0 or none installed): the eager path ran")
-    assert compiles[1] == compiles[2] == compiles[0], compiles
+    assert compiles == [1, 1, 1], compiles
 
 
 def test_resampling_is_exact_for_linear_functions():

@@ -91,10 +91,10 @@ def gather_rows(table, rows):
 
 def axis_weights(x, n):
     """Lower vertex (int64) and fraction of coordinates x ∈ [-1, 1] on an axis of n vertices;
-    `n` an int or a tensor broadcasting against x (one count per column)."""
-    n = torch.as_tensor(n, device=x.device)
+    `n` an int or a tensor broadcasting against x (one count per column). An int stays an int
+    (a tensor made of it would specialise a compiled loop to its value)."""
     pos = (x.clamp(-1, 1) + 1) * (0.5 * (n - 1))
-    lower = torch.minimum(pos.floor(), n - 2)
+    lower = torch.minimum(pos.floor(), n - 2) if isinstance(n, torch.Tensor) else pos.floor().clamp(max=n - 2)
     return lower.long(), pos - lower
 
 
@@ -116,7 +116,7 @@ def plane_lookup(xa, xb, na, nb):
     return index, weight
 
 
-def volume_lookup(points, resolution):
+def volume_lookup_eager(points, resolution):
     """Index and weight (N, 8) of trilinear interpolation in a volume of `resolution` vertices."""
     (i, fi), (j, fj), (k, fk) = (axis_weights(points[:, a], resolution[a]) for a in range(3))
     ny, nz = resolution[1], resolution[2]
@@ -127,6 +127,11 @@ def volume_lookup(points, resolution):
                 index.append(((i + di) * ny + (j + dj)) * nz + (k + dk))
                 weight.append(wi * wj * wk)
     return torch.stack(index, -1), torch.stack(weight, -1)
+
+
+# Training's lookups in one compiled loop: eagerly, the 8 corners' index and weight arithmetic
+# is ~25 passes over the samples (300k points: 16 ms compiled, several hundred eager).
+volume_lookup = CpuCompiled(volume_lookup_eager)
 
 
 def trilinear_eager(table, points, nx: int, ny: int, nz: int):
