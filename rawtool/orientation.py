@@ -70,6 +70,50 @@ def to_raw(image_tag: int, raw_tag: int) -> int:
     return _code_of(lambda a: _STEPS[inverse(raw_tag)](_STEPS[image_tag](a)))
 
 
+def compose(first: int, then: int) -> int:
+    """The code of turning by `first`, then by `then`."""
+    return _code_of(lambda a: _STEPS[then](_STEPS[first](a)))
+
+
+def box_means(grey: np.ndarray, height: int, width: int) -> np.ndarray:
+    """A 2D image shrunk to height×width by the means over a grid of boxes (integral image)."""
+    total = np.pad(np.asarray(grey, np.float64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    ys = np.linspace(0, grey.shape[0], height + 1).round().astype(int)
+    xs = np.linspace(0, grey.shape[1], width + 1).round().astype(int)
+    sums = total[ys[1:, None], xs[None, 1:]] - total[ys[:-1, None], xs[None, 1:]]
+    sums = sums - total[ys[1:, None], xs[None, :-1]] + total[ys[:-1, None], xs[None, :-1]]
+    return sums / np.maximum(np.diff(ys)[:, None] * np.diff(xs)[None, :], 1)
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    r = np.empty(x.size)
+    r[np.argsort(x.ravel(), kind="stable")] = np.arange(x.size)
+    return r
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's correlation of two same-shape arrays (ties broken by order): unchanged by any
+    increasing tone curve, gain or offset of either."""
+    ra, rb = _ranks(a) - (a.size - 1) / 2, _ranks(b) - (b.size - 1) / 2
+    return float((ra * rb).sum() / max(np.sqrt((ra * ra).sum() * (rb * rb).sum()), 1e-12))
+
+
+def best_turn(image: np.ndarray, reference: np.ndarray, candidates, size: int = 32) -> tuple[int, list[float]]:
+    """Of the codes `candidates`, the one that turns the grey `image` (as stored) into the view of
+    the grey `reference` (a raw frame's pixels), and each candidate's rank correlation of their
+    box means (`size` along the longer side; the tone curve, white balance and exposure of a
+    camera JPEG against linear raw data do not move it)."""
+    h, w = reference.shape
+    gh, gw = (size, max(2, round(size * w / h))) if h >= w else (max(2, round(size * h / w)), size)
+    ref = box_means(reference, gh, gw)
+    scores = []
+    for code in candidates:
+        turned = exif_orient(image, code)
+        fits = abs(turned.shape[0] / turned.shape[1] - h / w) <= 0.01 * h / w
+        scores.append(rank_correlation(box_means(turned, gh, gw), ref) if fits else -1.0)
+    return candidates[int(np.argmax(scores))], scores
+
+
 def parse(value) -> int | None:
     """An Orientation tag's value (a code, or exiftool's name of one) as a code 1-8; None when
     it is neither."""

@@ -448,17 +448,49 @@ def test_turned_and_tagged_jpegs_give_the_poses_of_unturned_ones(photos_scene, t
     assert json.loads(mixed.artifact("poses", "cameras").read_text())["views"][1]["file"] == "poses/images/view_001.jpg"
 
 
-def test_a_jpeg_turned_without_a_tag_is_one_line(photos_scene, tmp_path):
+@pytest.mark.parametrize("code", [6, 8])
+def test_the_turn_of_a_jpeg_turned_without_a_tag_is_told_from_its_pixels(photos_scene, code):
+    """A camera JPEG whose pixels an app turned a quarter (either way) and left untagged: of the two
+    quarter turns that fit its raw frame's shape, the one that undoes it correlates with the raw
+    mosaic (0.9+) and the other does not; a JPEG of another view's content does not tell."""
+    from rawtool.io.dng import read_metadata, read_pixels
+    from rawtool.io.images import read_frame
+    from rawtool.orientation import best_turn, exif_orient, inverse
+
+    raw = photos_scene.raw_dir / "view_002.dng"
+    mosaic = read_pixels(raw, read_metadata(raw)).astype(np.float64)
+    grey = mosaic.reshape(60, 2, 80, 2).sum((1, 3))
+    jpeg = read_frame(photos_scene.images_dir / "view_002.jpg").mean(-1)
+    turned, scores = best_turn(exif_orient(jpeg, code), grey, [6, 8])
+    assert turned == inverse(code) and max(scores) > 0.85 and min(scores) < 0.5, scores
+    flat = np.full((160, 120), 0.5)
+    assert max(best_turn(flat, grey, [6, 8])[1]) < 0.5
+
+
+def test_a_jpeg_turned_without_a_tag_is_turned_back(photos_scene, tmp_path):
+    """poses turns it back before COLMAP sees it, and says so; a JPEG turned whose pixels do not
+    tell the way (a flat grey one) is one line, nothing written."""
     from conftest import copy_scene
 
-    from rawtool.io.images import read_frame
+    from rawtool.io.images import image_header, read_frame
     from rawtool.orientation import exif_orient
 
     scene = copy_scene(photos_scene, tmp_path / "s")
     jpg = scene.images_dir / "view_002.jpg"
-    write_jpeg(jpg, exif_orient(read_frame(jpg), 6))
+    original = read_frame(jpg)
+    write_jpeg(jpg, exif_orient(original, 6))
+    m = stage.run(scene, stage.PosesOptions(camera_model="SIMPLE_PINHOLE"), progress=False)
+    assert m["decisions"]["orientation"]["value"] == {"view_002.jpg": 8}
+    assert "told from the pixels" in m["decisions"]["orientation"]["why"]
+    back = scene.stage_dir("poses") / "images" / "view_002.jpg"
+    assert image_header(back)[:2] == (160, 120)
+    assert np.abs(read_frame(back).astype(int) - original).mean() < 4  # two JPEG encodings apart
+    assert m["figures"]["registered"] == 10
+
+    scene = copy_scene(photos_scene, tmp_path / "flat")
+    write_jpeg(scene.images_dir / "view_002.jpg", np.full((160, 120, 3), 128, np.uint8))
     r = run_cli("poses", scene.root)
-    assert_one_line_error(r, "view_002.jpg: 120×160 once turned into its raw frame's orientation")
+    assert_one_line_error(r, "view_002.jpg: 120×160 once turned into its raw frame's orientation", "do not tell")
     assert_nothing_written(scene.root)
 
 

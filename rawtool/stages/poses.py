@@ -190,10 +190,11 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
     """Per camera image (by file name), how to turn it into its raw frame's pixel orientation:
     {turn (an EXIF code, `orientation.to_raw`), tag (the image's EXIF Orientation), raw_tag (its
     raw frame's Orientation, None without a raw frame: the image is taken as stored, as COLMAP
-    reads it)}. The raw frame is the one of the same stem, in any case. One-line errors for an
-    image whose turned shape does not fit its raw frame's, or images of several sizes."""
+    reads it); detected: the correlation, for a quarter turn told from the pixels
+    (`untagged_turn`)}. The raw frame is the one of the same stem, in any case. One-line errors
+    for an image whose turned shape does not fit its raw frame's, or images of several sizes."""
     from rawtool.io.dng import read_layout
-    from rawtool.io.images import image_header, is_heif
+    from rawtool.io.images import image_header
 
     raws = {view_key(p.stem): p for p in scene.raw_files()}
     turns, sizes = {}, {}
@@ -207,17 +208,52 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
         raw_w, raw_h, raw_tag = read_layout(raw, scene.sidecar(raw))
         turn = orientation.to_raw(tag, raw_tag)
         w, h = orientation.oriented_size(width, height, turn)
+        entry = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
         if abs(w / h - raw_w / raw_h) > 0.01 * raw_w / raw_h:
-            kind = "HEIC" if is_heif(f) else "JPEG"
-            raise RawtoolError(
-                f"{f}: {w}×{h} once turned into its raw frame's orientation ({kind} Orientation {tag}, "
-                f"{raw.name} Orientation {raw_tag}), but {raw.name} is {raw_w}×{raw_h}: the {kind} was turned "
-                "without an EXIF tag saying so; re-export it with its tag, or give the DNG its Orientation"
-            )
-        turns[f.name] = {"turn": turn, "tag": tag, "raw_tag": raw_tag}
+            entry = untagged_turn(scene, f, raw, entry, (w, h), (raw_w, raw_h))
+            w, h = h, w
+        turns[f.name] = entry
         sizes[f] = (w, h)
     _one_size(sizes, " (in its raw frame's orientation)")
     return turns
+
+
+# An untagged quarter turn is taken from the pixels when its correlation is at least this, and
+# this much above the other turn's (a right turn scores 0.8-1 on photos, a wrong one below 0.4).
+TURN_MIN_CORRELATION, TURN_MIN_MARGIN = 0.5, 0.25
+
+
+def untagged_turn(scene: Scene, image: Path, raw: Path, entry: dict, size, raw_size) -> dict:
+    """`entry` of an image whose pixels were turned a quarter without a tag saying so (its shape
+    once turned by the tags is the raw frame's transposed): the extra quarter turn told from the
+    pixels (`orientation.best_turn` against the raw frame's 2×2-binned mosaic), recorded with its
+    correlation. One line naming the file when the pixels do not tell."""
+    from rawtool.io.dng import read_metadata, read_pixels
+    from rawtool.io.images import is_heif, read_frame
+
+    kind = "HEIC" if is_heif(image) else "JPEG"
+    (w, h), (raw_w, raw_h) = size, raw_size
+    problem = (
+        f"{image}: {w}×{h} once turned into its raw frame's orientation ({kind} Orientation {entry['tag']}, "
+        f"{raw.name} Orientation {entry['raw_tag']}), but {raw.name} is {raw_w}×{raw_h}"
+    )
+    if (h, w) != (raw_w, raw_h) and abs(h / w - raw_w / raw_h) > 0.01 * raw_w / raw_h:
+        raise RawtoolError(f"{problem}: not a turn of it; give the camera image of this raw frame")
+    meta = read_metadata(raw, scene.sidecar(raw))
+    pixels = read_pixels(raw, meta).astype(np.float64)
+    grey = pixels.mean(-1) if pixels.ndim == 3 else pixels[: pixels.shape[0] // 2 * 2, : pixels.shape[1] // 2 * 2]
+    if pixels.ndim == 2:
+        grey = grey.reshape(grey.shape[0] // 2, 2, grey.shape[1] // 2, 2).sum((1, 3))
+    candidates = [orientation.compose(entry["turn"], q) for q in (6, 8)]
+    code, scores = orientation.best_turn(read_frame(image).mean(-1), grey, candidates)
+    best, other = max(scores), min(scores)
+    if best < TURN_MIN_CORRELATION or best - other < TURN_MIN_MARGIN:
+        raise RawtoolError(
+            f"{problem}: the {kind} was turned without an EXIF tag saying so, and its pixels do not tell which "
+            f"way (rank correlation {scores[0]:.2f} / {scores[1]:.2f} for the two quarter turns); re-export it "
+            "with its tag, or give the DNG its Orientation"
+        )
+    return {**entry, "turn": code, "detected": round(best, 3)}
 
 
 def unmatched_warning(scene: Scene, files: list[Path]) -> str | None:
@@ -247,10 +283,18 @@ def orientation_reason(turns: dict[str, dict]) -> str:
             f"every image's pixels are stored in its raw frame's orientation (Orientation tags: {seen}): "
             "COLMAP reads them as they are"
         )
+    detected = {n: t["detected"] for n, t in turns.items() if "detected" in t}
+    told = ", ".join(f"{n} ({c:.2f})" for n, c in list(detected.items())[:8]) + (", …" if len(detected) > 8 else "")
     return (
         f"{len(turned)} of {len(turns)} image(s) stored in another orientation than their raw frame's pixels "
         f"(Orientation tags: {seen}): turned into it in poses/images/ (the others linked there), as COLMAP "
         "reads pixels as stored and the poses must fit the raw data"
+        + (
+            f"; {len(detected)} turned a quarter without a tag saying so, the turn told from the pixels (rank "
+            f"correlation with the raw frame: {told})"
+            if detected
+            else ""
+        )
     )
 
 

@@ -467,7 +467,8 @@ def find_photos(folder: Path, views: int | None, orientation: str) -> tuple[list
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in PHOTO_SUFFIXES)
     if not files:
         raise RawtoolError(
-            f"{folder}: no JPEG, PNG or HEIC photos (*.jpg, *.jpeg, *.png, *.heic, *.heif); give --from-photos the folder that holds them"
+            f"{folder}: no JPEG, PNG or HEIC photos (*.jpg, *.jpeg, *.png, *.heic, *.heif); "
+            "give --from-photos the folder that holds them"
         )
     total = len(files)
     if views is not None:
