@@ -219,7 +219,8 @@ def image_turns(scene: Scene, files: list[Path]) -> dict[str, dict]:
 
 
 # An untagged quarter turn is taken from the pixels when its correlation is at least this, and
-# this much above the other turn's (a right turn scores 0.8-1 on photos, a wrong one below 0.4).
+# this much above the other turn's (measured: the right turn 0.92-0.99, the wrong one -0.24 to
+# 0.47, on the test scene and on dark fern and monstree unprocessed by synth --from-photos).
 TURN_MIN_CORRELATION, TURN_MIN_MARGIN = 0.5, 0.25
 
 
@@ -241,9 +242,11 @@ def untagged_turn(scene: Scene, image: Path, raw: Path, entry: dict, size, raw_s
         raise RawtoolError(f"{problem}: not a turn of it; give the camera image of this raw frame")
     meta = read_metadata(raw, scene.sidecar(raw))
     pixels = read_pixels(raw, meta).astype(np.float64)
-    grey = pixels.mean(-1) if pixels.ndim == 3 else pixels[: pixels.shape[0] // 2 * 2, : pixels.shape[1] // 2 * 2]
-    if pixels.ndim == 2:
-        grey = grey.reshape(grey.shape[0] // 2, 2, grey.shape[1] // 2, 2).sum((1, 3))
+    if pixels.ndim == 3:  # LinearRaw
+        grey = pixels.mean(-1)
+    else:  # a CFA mosaic: one sum per 2×2 Bayer block
+        h2, w2 = pixels.shape[0] // 2, pixels.shape[1] // 2
+        grey = pixels[: 2 * h2, : 2 * w2].reshape(h2, 2, w2, 2).sum((1, 3))
     candidates = [orientation.compose(entry["turn"], q) for q in (6, 8)]
     code, scores = orientation.best_turn(read_frame(image).mean(-1), grey, candidates)
     best, other = max(scores), min(scores)
