@@ -106,6 +106,7 @@ def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
         return field.density(points)
 
     density = CpuCompiled(render_loop)
+    density.enabled = True  # whatever NERF_COMPILE says (tests that spawn processes turn it off)
     field = make_field((6, 5, 4), density="grid", colour="grid", colour_components=3)
     p = torch.rand(500, 3) * 2 - 1
     compiles = []
@@ -117,7 +118,7 @@ def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
         with torch.no_grad():
             torch.testing.assert_close(fused, field.density(p), rtol=1e-5, atol=1e-5)
     if not density.enabled:
-        pytest.skip("no compiler here (NERF_COMPILE=0 or none installed): the eager path ran")
+        pytest.skip("no C++ compiler here: the eager path ran")
     assert compiles == [1, 1, 1], compiles
 
 
