@@ -177,8 +177,16 @@ def field_size(space, width: int, height: int, snr: float | None = None, longest
 # and 20.70 (seed 1), so ±1 dB is run-to-run spread at this length; + colour 256³ 21.31 dB
 # (SSIM 0.51 → 0.69), each step ~2.7× the first's. Without importance samples a finer grid lost
 # (colour VM 384³ 11.5 dB, density 128³ 16.7 dB): 32 samples along a ray lie 2 cells of 128³
-# apart, and the vertices between them never learn.
-SAMPLING_360 = {"samples_per_ray": 64, "occupancy_resolution": (128, 128, 128), "importance_samples": 32}
+# apart, and the vertices between them never learn. Cells are culled only below 0.1 % opacity
+# per sample (the NDC default's 1 % culled the room's far wall at the first updates, before its
+# density formed, and RawNeRF explained it with a layer in front: 470 steps, `rawtool eval`,
+# 20.45 dB at 1 %, 23.01 at 0.1 %, 23.08 at 0.01 %, 23.12 never culled at 1.35× the step time).
+SAMPLING_360 = {
+    "samples_per_ray": 64,
+    "occupancy_resolution": (128, 128, 128),
+    "importance_samples": 32,
+    "occupancy_alpha": 1e-3,
+}
 
 
 def sampling_for(space) -> dict:

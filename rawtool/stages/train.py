@@ -36,7 +36,7 @@ from rawtool.scene import Scene, StageWriter, fingerprint, manifests_input
 
 MODES = ("raw", "ldr")
 # The TrainConfig fields the `sampling` decision records.
-SAMPLING_KEYS = ("samples_per_ray", "occupancy_resolution", "importance_samples")
+SAMPLING_KEYS = ("samples_per_ray", "occupancy_resolution", "importance_samples", "occupancy_alpha")
 
 
 def parse_settings(items) -> dict:
@@ -310,7 +310,9 @@ def sampling_reason(layout: str, settings: dict) -> str:
     set_here = sorted(k for k in SAMPLING_KEYS if k in settings)
     return (
         "360°: 64 samples uniform in the contracted distance between the scene's bounds, culled by a 128³ "
-        "occupancy grid, then 32 more drawn from their weights (on the 360 preset +1.8 dB at 1000 steps)"
+        "occupancy grid, then 32 more drawn from their weights (on the 360 preset +1.8 dB at 1000 steps); "
+        "cells culled below 0.1 % opacity per sample, not NDC's 1 % (which culled the far wall of the 360 "
+        "preset before it formed: +2.6 dB at 470 steps)"
         + (f"; {', '.join(set_here)} set by --set" if set_here else "")
     )
 
