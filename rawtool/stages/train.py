@@ -312,8 +312,7 @@ def sampling_reason(layout: str, settings: dict) -> str:
         "360°: 64 samples uniform in the contracted distance between the scene's bounds, culled by a 128³ "
         "occupancy grid, then 32 more drawn from their weights (on the 360 preset +1.8 dB at 1000 steps); "
         "cells culled below 0.1 % opacity per sample, not NDC's 1 % (which culled the far wall of the 360 "
-        "preset before it formed: +2.6 dB at 470 steps)"
-        + (f"; {', '.join(set_here)} set by --set" if set_here else "")
+        "preset before it formed: +2.6 dB at 470 steps)" + (f"; {', '.join(set_here)} set by --set" if set_here else "")
     )
 
 
