@@ -67,7 +67,7 @@ def to_raw(image_tag: int, raw_tag: int) -> int:
     """The code that turns an image stored with EXIF tag `image_tag` into the pixel orientation
     of a raw frame tagged `raw_tag`, when both show the same view: shown = orient(image,
     image_tag) = orient(raw, raw_tag), so raw = orient⁻¹(orient(image, image_tag), raw_tag)."""
-    return _code_of(lambda a: _STEPS[inverse(raw_tag)](_STEPS[image_tag](a)))
+    return compose(image_tag, inverse(raw_tag))
 
 
 def compose(first: int, then: int) -> int:

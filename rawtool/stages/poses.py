@@ -238,7 +238,7 @@ def untagged_turn(scene: Scene, image: Path, raw: Path, entry: dict, size, raw_s
         f"{image}: {w}×{h} once turned into its raw frame's orientation ({kind} Orientation {entry['tag']}, "
         f"{raw.name} Orientation {entry['raw_tag']}), but {raw.name} is {raw_w}×{raw_h}"
     )
-    if (h, w) != (raw_w, raw_h) and abs(h / w - raw_w / raw_h) > 0.01 * raw_w / raw_h:
+    if abs(h / w - raw_w / raw_h) > 0.01 * raw_w / raw_h:
         raise RawtoolError(f"{problem}: not a turn of it; give the camera image of this raw frame")
     meta = read_metadata(raw, scene.sidecar(raw))
     pixels = read_pixels(raw, meta).astype(np.float64)

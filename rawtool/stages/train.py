@@ -35,8 +35,6 @@ from rawtool.errors import RawtoolError
 from rawtool.scene import Scene, StageWriter, fingerprint, manifests_input
 
 MODES = ("raw", "ldr")
-# The TrainConfig fields the `sampling` decision records.
-SAMPLING_KEYS = ("samples_per_ray", "occupancy_resolution", "importance_samples", "occupancy_alpha")
 
 
 def parse_settings(items) -> dict:
@@ -305,14 +303,19 @@ def field_reason(
 
 
 def sampling_reason(layout: str, settings: dict) -> str:
+    """The `sampling` decision's why; the 360° figures are `trainer.SAMPLING_360`'s."""
+    from nerf.trainer import SAMPLING_360 as s
+
     if layout == "forward":
         return "NDC: samples uniform in disparity, culled by the occupancy grid"
-    set_here = sorted(k for k in SAMPLING_KEYS if k in settings)
+    set_here = sorted(k for k in s if k in settings)
     return (
-        "360°: 64 samples uniform in the contracted distance between the scene's bounds, culled by a 128³ "
-        "occupancy grid, then 32 more drawn from their weights (on the 360 preset +1.8 dB at 1000 steps); "
-        "cells culled below 0.1 % opacity per sample, not NDC's 1 % (which culled the far wall of the 360 "
-        "preset before it formed: +2.6 dB at 470 steps)" + (f"; {', '.join(set_here)} set by --set" if set_here else "")
+        f"360°: {s['samples_per_ray']} samples uniform in the contracted distance between the scene's bounds, "
+        f"culled by a {s['occupancy_resolution'][0]}³ occupancy grid, then {s['importance_samples']} more drawn "
+        f"from their weights (on the 360 preset +1.8 dB at 1000 steps); cells culled below "
+        f"{100 * s['occupancy_alpha']:g} % opacity per sample, not NDC's 1 % (which culled the far wall of the "
+        "360 preset before it formed: +2.6 dB at 470 steps)"
+        + (f"; {', '.join(set_here)} set by --set" if set_here else "")
     )
 
 
@@ -603,7 +606,7 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         )
         wr.decide(
             "sampling",
-            {k: getattr(cfg, k) for k in SAMPLING_KEYS},
+            {k: getattr(cfg, k) for k in trainer.SAMPLING_360},
             sampling_reason(p.layout, opts.trainer),
         )
         weight = trainer.regulariser_weight(cfg, 1.0)
