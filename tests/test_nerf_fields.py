@@ -153,6 +153,19 @@ def test_encoders_grow_and_keep_smooth_content(name):
         assert float((after - before).abs().mean()) < 0.5 * float(before.abs().mean())
 
 
+@pytest.mark.parametrize("components", [1, 3])
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_grown_tables_are_row_major(name, components):
+    """A one-channel table resampled through a transpose keeps the transpose's strides (1, M)
+    under `.contiguous()`, and MKL's sparse product then copies it on every lookup."""
+    small = {"hash": (16, 16, 16)}.get(name, (8, 6, 4))
+    options = {"log2_table": 10, "levels": 4, "base_resolution": 4} if name == "hash" else {}
+    enc = make_encoder(name, small, components, torch.Generator().manual_seed(0), **options)
+    enc.grow(tuple(2 * r for r in small))
+    for p in enc.parameters():
+        assert p.stride() == (p.shape[1], 1) if p.dim() == 2 else p.is_contiguous()
+
+
 def test_pyramid_is_the_sum_of_its_levels_as_single_grids():
     g = torch.Generator().manual_seed(0)
     pyramid = make_encoder("pyramid", (17, 9, 6), 3, g, levels=3)

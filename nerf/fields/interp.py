@@ -156,7 +156,7 @@ def resample_plane(table, shape, new_shape):
     image = torch.nn.functional.interpolate(
         image, size=(new_shape[1], new_shape[0]), mode="bilinear", align_corners=True
     )
-    return image.reshape(c, -1).T.contiguous()
+    return row_major(image.reshape(c, -1).T)
 
 
 def resample_volume(table, shape, new_shape):
@@ -164,4 +164,11 @@ def resample_volume(table, shape, new_shape):
     c = table.shape[1]
     volume = table.T.reshape(1, c, *shape)
     volume = torch.nn.functional.interpolate(volume, size=tuple(new_shape), mode="trilinear", align_corners=True)
-    return volume.reshape(c, -1).T.contiguous()
+    return row_major(volume.reshape(c, -1).T)
+
+
+def row_major(table):
+    """A copy of `table` (M, C) with row-major strides (C, 1). `.contiguous()` keeps a
+    transpose's strides (1, M) when C = 1, and MKL's sparse product (`interpolate`) then copies
+    the whole table on every lookup: 8 ms per lookup of a 786k-row density grid."""
+    return table.clone(memory_format=torch.contiguous_format)
