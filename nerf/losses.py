@@ -12,7 +12,7 @@ normalises by the mask sum); regularisers are means over rays.
 import torch
 
 from nerf.config import EPSILON, POWER, RGB_LOSSES
-from nerf.fields.interp import gather_rows
+from nerf.fields.interp import interpolate
 
 # Floor of the loss weight's denominator: keeps ε → 0 with ŷ → 0 finite (1e-8 ≪ any ε used).
 MIN_DENOMINATOR = 1e-8
@@ -162,17 +162,22 @@ def grid_tv(table, resolution, vertices=None, offset: int = 0):
     Σ over the three axes and the channels of the squared forward difference to the next
     vertex (0 at the last vertex of an axis, which has none). Plenoxels' TV on a random subset
     of cells: cheap, and 0 for a constant grid (empty or opaque alike). The volume may be a
-    block of a larger table, starting at row `offset` (`PyramidFeatures`' levels). Rows are read
-    through `gather_rows`, so a row-sparse table's gradient stays sparse."""
+    block of a larger table, starting at row `offset` (`PyramidFeatures`' levels). The 3·N
+    differences are one `interpolate` (weights +1 at the neighbour, -1 at the vertex; a vertex
+    with no neighbour on an axis is its own), so a step scatters the gradient once per grid,
+    and a row-sparse table's gradient stays sparse."""
     nx, ny, nz = (int(r) for r in resolution)
     if vertices is None:
         vertices = torch.arange(nx * ny * nz, device=table.device)
     if len(vertices) == 0:
         return table.sum() * 0.0
     i, j, k = vertices // (ny * nz), (vertices // nz) % ny, vertices % nz
-    centre = gather_rows(table, vertices + offset)
-    total = centre.new_zeros(())
-    for inside, step in ((i < nx - 1, ny * nz), (j < ny - 1, nz), (k < nz - 1, 1)):
-        neighbour = gather_rows(table, torch.where(inside, vertices + step, vertices) + offset)
-        total = total + ((neighbour - centre).square().sum(-1) * inside).sum()
-    return total / len(vertices)
+    neighbours = torch.cat(
+        [
+            torch.where(inside, vertices + step, vertices)
+            for inside, step in ((i < nx - 1, ny * nz), (j < ny - 1, nz), (k < nz - 1, 1))
+        ]
+    )
+    index = torch.stack([neighbours, vertices.repeat(3)], -1) + offset
+    weight = torch.tensor([1.0, -1.0], dtype=table.dtype, device=table.device).repeat(len(index), 1)
+    return interpolate(table, index, weight).square().sum() / len(vertices)

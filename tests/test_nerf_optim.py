@@ -3,9 +3,14 @@
 import torch
 
 from nerf import losses
-from nerf.fields.interp import gather_rows, interpolate, splat_eager, volume_lookup
+from nerf.fields.interp import interpolate, splat_eager, volume_lookup
 from nerf.optim import FieldOptimizer, RowSparseAdam
 from nerf.trainer import clip_gradients
+
+
+def rows_of(table, rows):
+    """table[rows] through `interpolate` (the lookup that feeds a row-sparse gradient sink)."""
+    return interpolate(table, rows[:, None], torch.ones(len(rows), 1, dtype=table.dtype))
 
 
 def test_sink_receives_the_dense_gradient_on_touched_rows():
@@ -34,7 +39,7 @@ def test_rows_touched_every_step_follow_dense_adam():
     for _ in range(20):
         target = torch.randn(40, 2, generator=g)
         for p in (sparse, dense):
-            ((gather_rows(p, rows) - target) ** 2).sum().backward()
+            ((rows_of(p, rows) - target) ** 2).sum().backward()
         opt_s.step()
         opt_d.step()
         opt_d.zero_grad()
@@ -44,9 +49,9 @@ def test_rows_touched_every_step_follow_dense_adam():
 def test_untouched_rows_and_their_moments_stay():
     table = torch.nn.Parameter(torch.zeros(10, 1))
     opt = RowSparseAdam([table], lr=0.1)
-    (gather_rows(table, torch.tensor([2, 5])).sum()).backward()
+    (rows_of(table, torch.tensor([2, 5])).sum()).backward()
     opt.step()
-    (gather_rows(table, torch.tensor([5])).sum()).backward()
+    (rows_of(table, torch.tensor([5])).sum()).backward()
     opt.step()
     moved = (table.detach()[:, 0] != 0).nonzero()[:, 0].tolist()
     assert moved == [2, 5]
@@ -91,7 +96,7 @@ def test_field_optimizer_round_trips_its_state():
     table = torch.nn.Parameter(torch.randn(8, 1))
     weight = torch.nn.Parameter(torch.randn(3))
     opt = FieldOptimizer([{"params": [table], "lr": 0.1, "base_lr": 0.1}], [{"params": [weight], "lr": 0.01}])
-    (gather_rows(table, torch.tensor([1, 3])).sum() + weight.sum()).backward()
+    (rows_of(table, torch.tensor([1, 3])).sum() + weight.sum()).backward()
     opt.gradients()
     opt.step()
     again = FieldOptimizer([{"params": [table], "lr": 0.1, "base_lr": 0.1}], [{"params": [weight], "lr": 0.01}])

@@ -84,11 +84,6 @@ def interpolate(table, index, weight):
     return _Interpolate.apply(table, index, weight)
 
 
-def gather_rows(table, rows):
-    """table[rows] (R, C) through `interpolate`, so that a row-sparse table's gradient stays sparse."""
-    return interpolate(table, rows[:, None], torch.ones(len(rows), 1, dtype=table.dtype, device=table.device))
-
-
 def axis_weights(x, n):
     """Lower vertex (int64) and fraction of coordinates x ∈ [-1, 1] on an axis of n vertices;
     `n` an int or a tensor broadcasting against x (one count per column). An int stays an int
