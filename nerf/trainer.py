@@ -319,18 +319,19 @@ def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, i
 def clip_gradients(grads: list, clip_value: float, clip_norm: float) -> bool:
     """Clip gradient tensors in place by value, then by their global norm (the official code's
     order; torch's clip_grad_norm_ scale max_norm / (norm + 1e-6)). Returns False, leaving them
-    untouched, when any is NaN or infinite (the step is to be skipped)."""
-    if not grads or not all(bool(torch.isfinite(g).all()) for g in grads):
+    untouched, when any is NaN or infinite (the step is to be skipped). One pass per tensor
+    for each of the test (a sum, which NaN and ±inf reach; a finite sum past float32's 3.4e38
+    counts as infinite), the clamp, the norm and the scaling."""
+    if not grads or not bool(torch.isfinite(torch.stack([g.sum() for g in grads])).all()):
         return False
     if clip_value > 0:
-        for g in grads:
-            g.clamp_(-clip_value, clip_value)
+        torch._foreach_clamp_min_(grads, -clip_value)
+        torch._foreach_clamp_max_(grads, clip_value)
     if clip_norm > 0:
-        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
         scale = clip_norm / (float(norm) + 1e-6)
         if scale < 1:
-            for g in grads:
-                g.mul_(scale)
+            torch._foreach_mul_(grads, scale)
     return True
 
 

@@ -73,8 +73,10 @@ def test_clip_gradients_matches_torch():
     assert clip_gradients(ours, 0.1, 0.1)
     for p, x in zip(params, ours):
         torch.testing.assert_close(x, p.grad)
-    bad = [torch.tensor([1.0, float("nan")])]
-    assert not clip_gradients(bad, 0.1, 0.1) and torch.isnan(bad[0][1])
+    for value in (float("nan"), float("inf"), -float("inf")):
+        bad = [torch.tensor([1.0, 2.0]), torch.tensor([1.0, value])]
+        assert not clip_gradients(bad, 0.1, 0.1)
+        assert bad[0].tolist() == [1.0, 2.0] and bad[1][0] == 1.0  # untouched
 
 
 def test_grid_tv_gradient_is_the_same_sparse_or_dense():
