@@ -31,7 +31,7 @@ class GridFeatures(torch.nn.Module):
     def forward(self, points):
         if torch.compiler.is_compiling():  # traced into a compiled render loop (`model.midpoint_samples`)
             return trilinear_eager(self.table, points, *self.vertices)
-        if torch.is_inference_mode_enabled():  # rendering: no gradient, one fused loop
+        if not torch.is_grad_enabled():  # rendering and training's no-gradient passes: one fused loop
             return trilinear(self.table, points, *self.vertices)
         index, weight = volume_lookup(points, self.resolution)
         return interpolate(self.table, index, weight)
