@@ -13,7 +13,7 @@ sample positions, which are not optimised.
 
 On CPU, the forward pass is one CSR sparse × dense product (MKL) and the backward pass the
 transposed product as a multiply-scatter loop compiled by TorchInductor (`splat`); lookups
-without gradients (rendering, under `torch.inference_mode`) in volumes go through `trilinear`,
+without grad mode (rendering; training's no-gradient passes) in volumes go through `trilinear`,
 the eight gathers and weights fused into one compiled loop. Measured
 on this project's 2-core Xeon (torch 2.13, one thread): 600k lookups of 4 × 16 channels
 scatter in 33 ms compiled against 427 ms eager (`index_add_` of the weighted gradient); the
