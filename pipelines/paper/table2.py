@@ -6,7 +6,7 @@ object, noisy input vs LDR NeRF vs RawNeRF: results/table2/.
 The scene is the world of `rawtool synth --preset object` (a cluster of objects on black).
 With `--rig hemisphere` it is that command's scene itself (views on the upper hemisphere,
 --no-noise; its clean linear EXRs in camera RGB and its foreground masks are the data); with
-`--rig forward` (the default: 1000 steps of the NDC space fit this CPU's time; the contracted
+`--rig forward` (the default: 2000 steps of the NDC space fit this CPU's time; the contracted
 space trains, but slower) the same world is rendered here by synth's functions from
 forward-facing cameras (NDC space).
 As §5.3, there is no mosaic, demosaic or quantisation: at shutter t each view is x·L·t plus
@@ -204,8 +204,8 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="paper scale: 160 views of 400×400, every shutter, 20000 steps")
     ap.add_argument("--shutters", nargs="*", default=None, help="shutter labels [inf 1/30 1/240; --full: all seven]")
-    ap.add_argument("--steps", type=int, default=None, help="training steps per model [1000; --full 20000]")
-    ap.add_argument("--views", type=int, default=56, help="forward rig: views (every 7th held out) [56; --full 160]")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per model [2000; --full 20000]")
+    ap.add_argument("--views", type=int, default=224, help="forward rig: views (every 7th held out) [224; --full 160]")
     ap.add_argument("--scene", type=Path, default=None, help="scene folder [results/table2/scene]")
     ap.add_argument(
         "--rig",
@@ -220,7 +220,7 @@ def main(argv: list[str]) -> int:
     if unknown:
         print(f"table2: --shutters {unknown[0]}: not one of {' '.join(SHUTTERS)}")
         return 2
-    steps = args.steps or (20000 if args.full else 1000)
+    steps = args.steps or (20000 if args.full else 2000)
     out = results_dir("table2")
     scene = args.scene or out / "scene"
     if args.rig == "forward":
