@@ -205,7 +205,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--full", action="store_true", help="paper scale: 160 views of 400×400, every shutter, 20000 steps")
     ap.add_argument("--shutters", nargs="*", default=None, help="shutter labels [inf 1/30 1/240; --full: all seven]")
     ap.add_argument("--steps", type=int, default=None, help="training steps per model [2000; --full 20000]")
-    ap.add_argument("--views", type=int, default=224, help="forward rig: views (every 7th held out) [224; --full 160]")
+    ap.add_argument("--views", type=int, default=448, help="forward rig: views (every 7th held out) [448; --full 160]")
     ap.add_argument("--scene", type=Path, default=None, help="scene folder [results/table2/scene]")
     ap.add_argument(
         "--rig",
