@@ -227,7 +227,7 @@ TURN_MIN_CORRELATION, TURN_MIN_MARGIN = 0.5, 0.25
 def untagged_turn(scene: Scene, image: Path, raw: Path, entry: dict, size, raw_size) -> dict:
     """`entry` of an image whose pixels were turned a quarter without a tag saying so (its shape
     once turned by the tags is the raw frame's transposed): the extra quarter turn told from the
-    pixels (`orientation.best_turn` against the raw frame's 2×2-binned mosaic), recorded with its
+    pixels (`orientation.best_turn` against the raw frame's mosaic), recorded with its
     correlation. One line naming the file when the pixels do not tell."""
     from rawtool.io.dng import read_metadata, read_pixels
     from rawtool.io.images import is_heif, read_frame
@@ -241,12 +241,8 @@ def untagged_turn(scene: Scene, image: Path, raw: Path, entry: dict, size, raw_s
     if abs(h / w - raw_w / raw_h) > 0.01 * raw_w / raw_h:
         raise RawtoolError(f"{problem}: not a turn of it; give the camera image of this raw frame")
     meta = read_metadata(raw, scene.sidecar(raw))
-    pixels = read_pixels(raw, meta).astype(np.float64)
-    if pixels.ndim == 3:  # LinearRaw
-        grey = pixels.mean(-1)
-    else:  # a CFA mosaic: one sum per 2×2 Bayer block
-        h2, w2 = pixels.shape[0] // 2, pixels.shape[1] // 2
-        grey = pixels[: 2 * h2, : 2 * w2].reshape(h2, 2, w2, 2).sum((1, 3))
+    pixels = read_pixels(raw, meta)
+    grey = pixels.mean(-1) if pixels.ndim == 3 else pixels  # LinearRaw; a mosaic's CFA averages out in the boxes
     candidates = [orientation.compose(entry["turn"], q) for q in (6, 8)]
     code, scores = orientation.best_turn(read_frame(image).mean(-1), grey, candidates)
     best, other = max(scores), min(scores)
