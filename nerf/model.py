@@ -21,22 +21,52 @@ COLOUR_WEIGHT_THRESHOLD = 1e-4
 TRANSMITTANCE_THRESHOLD = 1e-4
 
 
+def midpoints(origins, dirs, u_start, u_end, space):
+    """Field points (B·K, 3) at the midpoints of the intervals [u_start, u_end] (B, K) on
+    prepared rays (B, 3), and the intervals' lengths Δ (B·K,), laid out as the intervals."""
+    u0, u1 = u_start.reshape(-1, 1), u_end.reshape(-1, 1)
+    rays = (origins[:, None, :].expand(u_start.shape + (3,)), dirs[:, None, :].expand(u_start.shape + (3,)))
+    rays = (rays[0].reshape(-1, 3), rays[1].reshape(-1, 3))
+    return space.points(rays, 0.5 * (u0 + u1))[:, 0], space.lengths(rays, u0, u1)[:, 0]
+
+
 def midpoint_samples_eager(origins, dirs, u_start, u_end, valid, space, field):
     """Samples at the midpoints of the intervals [u_start, u_end] (B, K) on prepared rays
     (B, 3), laid out as the intervals (no gathers): field points (B, K, 3), density σ and
     lengths Δ (B, K), both 0 where not `valid` (as `RadianceModel.padded` lays them out)."""
-    u0, u1 = u_start[..., None], u_end[..., None]
-    rays = (origins[:, None, :].expand(u_start.shape + (3,)), dirs[:, None, :].expand(u_start.shape + (3,)))
-    rays = (rays[0].reshape(-1, 3), rays[1].reshape(-1, 3))
-    points = space.points(rays, (0.5 * (u0 + u1)).reshape(-1, 1))[:, 0]
+    points, delta = midpoints(origins, dirs, u_start, u_end, space)
     sigma = field.density(points).reshape(u_start.shape)
-    delta = space.lengths(rays, u0.reshape(-1, 1), u1.reshape(-1, 1))[:, 0].reshape(u_start.shape)
     zero = torch.zeros((), dtype=sigma.dtype, device=sigma.device)
-    return points.reshape(u_start.shape + (3,)), torch.where(valid, sigma, zero), torch.where(valid, delta, zero)
+    sigma, delta = torch.where(valid, sigma, zero), torch.where(valid, delta.reshape(u_start.shape), zero)
+    return points.reshape(u_start.shape + (3,)), sigma, delta
 
 
-# Rendering's fine pass in one compiled loop (points, the density lookup, lengths).
+def midpoint_density_eager(origins, dirs, u_start, u_end, valid, space, field):
+    """`midpoint_samples`' σ and Δ alone (the points are not written)."""
+    return midpoint_samples_eager(origins, dirs, u_start, u_end, valid, space, field)[1:]
+
+
+# Rendering's density passes in one compiled loop each (points, the density lookup, lengths).
 midpoint_samples = CpuCompiled(midpoint_samples_eager)
+midpoint_density = CpuCompiled(midpoint_density_eager)
+
+
+def split_density_eager(origins, dirs, u_start, u_end, valid, owner, sigma_coarse, fresh, space, field):
+    """Field points (B, K + n, 3) at the midpoints of the pieces [u_start, u_end] that
+    `sampling.split_at` cut from the coarse intervals, and their σ and Δ (B, K + n), 0 where
+    not `valid`. A whole interval keeps its midpoint, so its σ is the coarse pass's
+    (`sigma_coarse` (B, K) by `owner`); the field is looked up only at the pieces `fresh`
+    (flat indices: those of the split intervals)."""
+    points, delta = midpoints(origins, dirs, u_start, u_end, space)
+    sigma = sigma_coarse.gather(1, owner).reshape(-1).index_put((fresh,), field.density(points[fresh]))
+    zero = torch.zeros((), dtype=sigma.dtype, device=sigma.device)
+    shape = u_start.shape
+    sigma, delta = torch.where(valid, sigma.reshape(shape), zero), torch.where(valid, delta.reshape(shape), zero)
+    return points.reshape(shape + (3,)), sigma, delta
+
+
+# Rendering's fine density pass in one compiled loop.
+split_density = CpuCompiled(split_density_eager)
 
 
 def occupied_samples_eager(origins, dirs, u, space, occupied):
@@ -45,11 +75,17 @@ def occupied_samples_eager(origins, dirs, u, space, occupied):
     return occupied_at(occupied, space.points((origins, dirs), u))
 
 
-def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field):
-    """Colour at the samples `index` (flat indices into the (B, K) samples) and the
-    composite of all (`render.composite`): rgb (B, 3), opacity (B,), depth (B,) in u."""
+# The coarse occupancy test in one compiled loop (points, cell index, lookup).
+occupied_samples = CpuCompiled(occupied_samples_eager)
+
+
+def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field, baked=None):
+    """Colour at the samples `index` (flat indices into the (B, K) samples; from the field's
+    `baked_colour_table()` when given) and the composite of all (`render.composite`): rgb
+    (B, 3), opacity (B,), depth (B,) in u."""
     b, k = w.shape
-    colour = field.colour(points.reshape(-1, 3)[index], dirs[index // k])
+    at = points.reshape(-1, 3)[index]
+    colour = field.colour(at, dirs[index // k]) if baked is None else field.baked_colour(at, baked)
     rgb = torch.zeros(b * k, 3, dtype=colour.dtype, device=colour.device).index_put((index,), colour)
     out = composite(w, rgb.reshape(b, k, 3), u_start, u_end, sigma, delta)
     return out.rgb, out.opacity, out.depth
@@ -57,10 +93,6 @@ def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field):
 
 # Rendering's colour lookups and compositing in one compiled loop (no gathers to flat samples and back).
 shade = CpuCompiled(shade_eager)
-
-
-# The coarse occupancy test in one compiled loop (points, cell index, lookup).
-occupied_samples = CpuCompiled(occupied_samples_eager)
 
 
 class RadianceModel(torch.nn.Module):
@@ -93,35 +125,33 @@ class RadianceModel(torch.nn.Module):
         `n_coarse`."""
         return self.n_coarse * math.ceil(self.samples_per_ray / self.n_coarse)
 
-    def fine_samples(self, rays, n_rays: int, device, randomized: bool = False, generator=None):
-        """Fine intervals (B, K) inside the occupied coarse intervals, their validity, and which
-        of them light may reach (None: not known yet). With `importance_samples` = n, those
-        intervals are then split at n points drawn from their compositing weights
-        (`sampling.importance_cuts`, density at their midpoints, no gradient), so that the
-        samples crowd where the coarse pass found surfaces; a piece is reached when the start
-        of its interval is (transmittance above TRANSMITTANCE_THRESHOLD)."""
+    def coarse_intervals(self, rays, n_rays: int, device):
+        """The fine intervals (B, K) inside the occupied coarse ones, and their validity."""
         u_mid = ((torch.arange(self.n_coarse, device=device) + 0.5) / self.n_coarse).expand(n_rays, -1)
         with torch.no_grad():  # one compiled graph for training and rendering (grad mode is one of its guards)
             hit = occupied_samples(*rays, u_mid, self.space, self.occupancy.occupied)
         order, valid = pack(hit)
-        u_start, u_end, valid = subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
+        return subdivide(order, valid, self.n_coarse, self.n_samples // self.n_coarse)
+
+    def fine_samples(self, rays, n_rays: int, device, randomized: bool = False, generator=None):
+        """`coarse_intervals`, and which of them light may reach (None: not known yet). With
+        `importance_samples` = n, those intervals are then split at n points drawn from their
+        compositing weights (`sampling.importance_cuts`, density at their midpoints, no
+        gradient), so that the samples crowd where the coarse pass found surfaces; a piece is
+        reached when the start of its interval is (transmittance above TRANSMITTANCE_THRESHOLD)."""
+        u_start, u_end, valid = self.coarse_intervals(rays, n_rays, device)
         if not self.importance_samples or not valid.any():
             return u_start, u_end, valid, None
         with torch.no_grad():
-            if torch.is_inference_mode_enabled():  # rendering: over the padded intervals, fused
-                _, sigma, delta = midpoint_samples(
-                    *rays, u_start.contiguous(), u_end.contiguous(), valid.contiguous(), self.space, self.field
-                )
-            else:
-                ray_id = torch.nonzero(valid)[:, 0]
-                flat_rays = (rays[0][ray_id], rays[1][ray_id])
-                u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
-                sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
-                delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
+            ray_id = torch.nonzero(valid)[:, 0]
+            flat_rays = (rays[0][ray_id], rays[1][ray_id])
+            u0, u1 = u_start[valid][:, None], u_end[valid][:, None]
+            sigma = self.padded(self.field.density(self.space.points(flat_rays, 0.5 * (u0 + u1))[:, 0]), valid)
+            delta = self.padded(self.space.lengths(flat_rays, u0, u1)[:, 0], valid)
             w = compositing_weights(sigma, delta)
             reached = log_transmittance(optical_thickness(sigma, delta)) > math.log(TRANSMITTANCE_THRESHOLD)
         cuts = importance_cuts(u_start, u_end, valid, w, self.importance_samples, randomized, generator)
-        u_start, u_end, valid, owner = split_at(u_start, u_end, valid, cuts)
+        u_start, u_end, valid, owner, _ = split_at(u_start, u_end, valid, cuts)
         return u_start, u_end, valid, reached.gather(1, owner)
 
     def render_rays(
@@ -161,16 +191,28 @@ class RadianceModel(torch.nn.Module):
 
     def infer_rays(self, origins, dirs, ratio=None, shutter=None) -> Rendered:
         """`render_rays` without gradients at the intervals' midpoints, for rendering (under
-        `torch.inference_mode`): the same samples, one density pass over the padded (B, K)
-        intervals fused in one loop (`midpoint_samples`: no gathers to flat samples and back),
-        then colour and compositing fused in another (`shade`); equal to `render_rays` to
-        float rounding."""
+        `torch.inference_mode`): the same samples, each pass fused in one loop over the padded
+        (B, K) intervals (no gathers to flat samples and back): the coarse density
+        (`midpoint_density`), the importance split's new pieces only (`split_density`: whole
+        intervals keep their coarse σ), then colour and compositing (`shade`); equal to
+        `render_rays` to float rounding."""
         rays = self.space.prepare(origins, dirs)
-        u_start, u_end, valid, _ = self.fine_samples(rays, len(origins), origins.device)
-        points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
+        u_start, u_end, valid = self.coarse_intervals(rays, len(origins), origins.device)
+        if self.importance_samples and valid.any():
+            sigma, delta = midpoint_density(*rays, u_start, u_end, valid, self.space, self.field)
+            w = compositing_weights(sigma, delta)
+            cuts = importance_cuts(u_start, u_end, valid, w, self.importance_samples, False)
+            u_start, u_end, valid, owner, whole = split_at(u_start, u_end, valid, cuts)
+            fresh = torch.nonzero((valid & ~whole).reshape(-1))[:, 0]
+            points, sigma, delta = split_density(
+                *rays, u_start, u_end, valid, owner, sigma, fresh, self.space, self.field
+            )
+        else:
+            points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
         needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]  # never padding: σ = Δ = 0
-        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field)
+        baked = self.field.baked_colour_table()
+        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field, baked)
         if ratio is not None:
             rgb = expose(rgb, ratio, shutter, self.exposure)
         return Rendered(rgb, opacity, depth, w, u_start, u_end)

@@ -149,8 +149,9 @@ inverse_cdf = CpuCompiled(inverse_cdf_eager)
 
 def split_at_eager(u_start, u_end, valid, cuts):
     """The kept intervals (B, K) split at `cuts` (B, n), positions inside them, sorted: returns
-    the pieces' u_start, u_end, valid and the index (into K) of the interval each lies in,
-    (B, K + n) each, sorted along each ray. Every interval start and every cut begins one
+    the pieces' u_start, u_end, valid, the index (into K) of the interval each lies in, and
+    whether it is that whole interval (no cut inside it), (B, K + n) each, sorted along each
+    ray. Every interval start and every cut begins one
     piece, which ends at the next of them or at its interval's end, whichever comes first;
     the zero-length pieces (a cut on an interval's start or on another cut) and the padding
     are marked invalid and set to the empty interval [1, 1]. The two sorted rows are merged
@@ -169,10 +170,11 @@ def split_at_eager(u_start, u_end, valid, cuts):
     owner = owner.scatter_(1, start_place, torch.arange(k, device=lo.device).expand_as(starts))
     owner = owner.scatter_(1, cut_place, cut_owner.clamp_min(0))
     following = torch.cat([lo[:, 1:], torch.full_like(lo[:, :1], big)], 1)
-    hi = torch.minimum(following, u_end.gather(1, owner))
-    kept = valid.gather(1, owner) & (lo >= starts.gather(1, owner)) & (hi > lo)
+    start, end = starts.gather(1, owner), u_end.gather(1, owner)
+    hi = torch.minimum(following, end)
+    kept = valid.gather(1, owner) & (lo >= start) & (hi > lo)
     one = torch.ones_like(lo)  # padding: empty intervals, finite
-    return torch.where(kept, lo, one), torch.where(kept, hi, one), kept, owner
+    return torch.where(kept, lo, one), torch.where(kept, hi, one), kept, owner, kept & (lo == start) & (hi == end)
 
 
 split_at = CpuCompiled(split_at_eager)

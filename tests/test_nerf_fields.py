@@ -95,7 +95,7 @@ def test_fused_trilinear_equals_the_csr_lookup():
 
 
 def test_a_compiled_loop_over_a_grid_does_not_compile_again_when_it_grows():
-    """A render loop that traces the grid in (as `model.midpoint_samples` does) compiles once
+    """A render loop that traces the grid in (as `model.midpoint_density` does) compiles once
     for every resolution: the vertex counts reach it as a tensor, not as constants, and the
     table's shape is dynamic; its values stay the eager lookup's after each growth."""
     import torch._dynamo.utils as dynamo_utils
@@ -196,6 +196,24 @@ def test_field_outputs_are_finite_and_positive():
     assert field.density(torch.zeros(0, 3)).shape == (0,) and field.colour(
         torch.zeros(0, 3), torch.zeros(0, 3)
     ).shape == (0, 3)
+
+
+def test_baked_colour_table_renders_the_field_colour_and_follows_its_changes():
+    """A dense colour grid's table through the head's linear map, interpolated, is the head
+    applied to the interpolated features (trilinear weights sum to 1), points outside the
+    cube included; the table is rebaked after an optimiser-style in-place update, and there
+    is none for a view-dependent head or another encoder."""
+    g = torch.Generator().manual_seed(3)
+    field = make_field((12, 10, 8), density="grid", colour="grid", colour_components=3, generator=g)
+    p = torch.rand(500, 3, generator=g) * 2.4 - 1.2
+    d = torch.randn(500, 3, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(field.baked_colour(p, field.baked_colour_table()), field.colour(p, d))
+        field.colour_encoder.table.add_(torch.randn(field.colour_encoder.table.shape, generator=g))
+        field.head.basis.weight.mul_(2)
+        torch.testing.assert_close(field.baked_colour(p, field.baked_colour_table()), field.colour(p, d))
+    assert make_field((8, 8, 8), colour="grid", colour_components=3, sh_degree=1).baked_colour_table() is None
+    assert make_field((8, 8, 8), colour="vm", colour_components=4).baked_colour_table() is None
 
 
 def test_hdr_colour_is_unbounded_above_but_finite():

@@ -101,8 +101,12 @@ def test_split_at_tiles_the_kept_intervals_exactly():
     u0, u1, valid = kept_intervals(keep)
     w = torch.rand(u0.shape, generator=g) * valid
     cuts = importance_cuts(u0, u1, valid, w, 12, randomized=True, generator=g)
-    a, b, kept, owner = split_at(u0, u1, valid, cuts)
+    a, b, kept, owner, whole = split_at(u0, u1, valid, cuts)
     assert a.shape[1] <= u0.shape[1] + 12
+    # A whole piece is its interval, and the intervals no cut falls strictly inside are the whole pieces.
+    assert torch.equal(whole, kept & (a == u0.gather(1, owner)) & (b == u1.gather(1, owner)))
+    cut_inside = ((cuts[:, None, :] > u0[..., None]) & (cuts[:, None, :] < u1[..., None])).any(-1)
+    assert int(whole.sum()) == int((valid & ~cut_inside).sum()) > 0
     torch.testing.assert_close(((b - a) * kept).sum(-1), ((u1 - u0) * valid).sum(-1))
     assert bool(torch.isfinite(a).all() & torch.isfinite(b).all())  # padding too: 0 · padding must stay 0
     assert bool(((u0.gather(1, owner) <= a) & (b <= u1.gather(1, owner)) | ~kept).all())  # each piece's interval
@@ -125,7 +129,7 @@ def test_split_at_compiled_equals_eager_and_a_sort_of_the_edges():
     fast, eager = split_at(u0, u1, valid, cuts), split_at_eager(u0, u1, valid, cuts)
     for a, b in zip(fast, eager):
         assert torch.equal(a, b)
-    a, b, kept, _ = fast
+    a, b, kept, _, _ = fast
     for r in range(len(u0)):
         edges = sorted(set(u0[r][valid[r]].tolist() + u1[r][valid[r]].tolist() + cuts[r].tolist()))
         inside = lambda m: any(x <= m < y for x, y in zip(u0[r][valid[r]].tolist(), u1[r][valid[r]].tolist()))  # noqa: E731

@@ -29,12 +29,18 @@ class GridFeatures(torch.nn.Module):
         return self.table.shape[1]
 
     def forward(self, points):
-        if torch.compiler.is_compiling():  # traced into a compiled render loop (`model.midpoint_samples`)
+        if torch.compiler.is_compiling():  # traced into a compiled render loop (`model.midpoint_density`)
             return trilinear_eager(self.table, points, *self.vertices)
         if not torch.is_grad_enabled():  # rendering and training's no-gradient passes: one fused loop
             return trilinear(self.table, points, *self.vertices)
         index, weight = volume_lookup(points, self.resolution)
         return interpolate(self.table, index, weight)
+
+    def lookup(self, table, points):
+        """`forward` without gradients, on another table (M, C') laid out as this grid's."""
+        if torch.compiler.is_compiling():
+            return trilinear_eager(table, points, *self.vertices)
+        return trilinear(table, points, *self.vertices)
 
     def parameter_groups(self) -> dict:
         return {"grid": [self.table], "net": []}
