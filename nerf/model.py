@@ -6,6 +6,7 @@ coordinates in [-1, 1]³; outputs are `render.Rendered` with depth in the sampli
 (`space.depth` converts it).
 """
 
+import contextlib
 import math
 
 import torch
@@ -112,6 +113,18 @@ class RadianceModel(torch.nn.Module):
         self.exposure = exposure
         self.samples_per_ray = samples_per_ray
         self.importance_samples = importance_samples
+        self.baked = None  # the field's baked colour table inside `baked_colours`
+
+    @contextlib.contextmanager
+    def baked_colours(self):
+        """Rendering inside looks colour up in the field's baked table
+        (`Field.baked_colour_table`, made once on entry): for many chunks of a field that does
+        not change meanwhile (an image). Outside, the field's colour is evaluated as it is."""
+        previous, self.baked = self.baked, self.field.baked_colour_table()
+        try:
+            yield
+        finally:
+            self.baked = previous
 
     @property
     def n_coarse(self) -> int:
@@ -211,8 +224,7 @@ class RadianceModel(torch.nn.Module):
             points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
         needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]  # never padding: σ = Δ = 0
-        baked = self.field.baked_colour_table()
-        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field, baked)
+        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field, self.baked)
         if ratio is not None:
             rgb = expose(rgb, ratio, shutter, self.exposure)
         return Rendered(rgb, opacity, depth, w, u_start, u_end)

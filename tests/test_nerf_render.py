@@ -133,3 +133,34 @@ def test_inference_renders_what_the_training_forward_renders():
         torch.testing.assert_close(out[key], getattr(eager, key), rtol=1e-5, atol=1e-6)
         tol = 3 * TRANSMITTANCE_THRESHOLD * float(out[key].abs().max()) + 1e-6
         torch.testing.assert_close(out[key], getattr(forward, key).detach(), rtol=0, atol=tol)
+
+
+def test_an_image_renders_the_field_as_it_is_after_a_training_step():
+    """`render_image` bakes the colour table for its chunks (`RadianceModel.baked_colours`); after
+    a fused Adam step (which updates the tables in place without bumping their version
+    counters) the next image shows the updated field, as the eager no-gradient forward does."""
+    from nerf.fields import make_field
+    from nerf.model import RadianceModel
+    from nerf.rays import Cameras, ContractedSpace
+    from nerf.sampling import OccupancyGrid
+    from nerf.views import render_image, view_rays
+
+    g = torch.Generator().manual_seed(5)
+    field = make_field((16, 16, 16), density="grid", colour="grid", colour_components=3, generator=g)
+    with torch.no_grad():
+        field.density_encoder.table.copy_(4 * torch.randn(field.density_encoder.table.shape, generator=g))
+    model = RadianceModel(ContractedSpace(torch.zeros(3), 1.0, 0.2, 50.0), field, OccupancyGrid((8, 8, 8)), None, 32)
+    c2w = torch.eye(4)[None].clone()
+    c2w[0, :3, 3] = torch.tensor([0.0, 0.0, -1.5])
+    cams = Cameras(c2w, torch.tensor([[20.0, 20.0, 12.0, 10.0]]), torch.zeros(1, 4), 24, 20)
+    origins, dirs = view_rays(cams, 0, torch.arange(24 * 20))
+    adam = torch.optim.Adam(field.parameters(), lr=0.5, fused=True)
+    for _ in range(2):
+        before = render_image(model, cams, 0)["rgb"]
+        with torch.no_grad():
+            eager = model.render_rays(origins, dirs).rgb.reshape(20, 24, 3).numpy()
+        np.testing.assert_allclose(before, eager, rtol=1e-5, atol=1e-6)
+        model.render_rays(origins, dirs).rgb.sum().backward()
+        adam.step()
+        adam.zero_grad()
+    assert float(np.abs(render_image(model, cams, 0)["rgb"] - before).max()) > 1e-3  # the step changed the image

@@ -103,19 +103,16 @@ class Field(torch.nn.Module):
     def colour(self, points, dirs):
         return self.head(self.colour_encoder(points), dirs)
 
+    @torch.no_grad()
     def baked_colour_table(self):
         """For rendering a dense colour grid seen through a view-independent head: the grid's
-        table through the head's linear map, (M, 3), kept until the table or the head changes
-        (else None). Trilinear weights sum to 1, so interpolating it equals the head applied
-        to the interpolated features, and a colour is one lookup (`baked_colour`)."""
+        table through the head's linear map, (M, 3) (else None). Trilinear weights sum to 1,
+        so interpolating it equals the head applied to the interpolated features, and a colour
+        is one lookup (`baked_colour`). A copy: make it again after the field changes."""
         grid, basis = self.colour_encoder, self.head.basis
         if not (isinstance(grid, GridFeatures) and self.head.sh_degree == 0):
             return None
-        key = (grid.table.data_ptr(), grid.table._version, basis.weight._version, basis.bias._version)
-        if getattr(self, "_baked_key", None) != key:
-            with torch.no_grad():
-                self._baked, self._baked_key = torch.addmm(basis.bias, grid.table, basis.weight.T), key
-        return self._baked
+        return torch.addmm(basis.bias, grid.table, basis.weight.T)
 
     def baked_colour(self, points, table):
         """`colour` from `baked_colour_table()`'s table."""
