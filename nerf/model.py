@@ -6,7 +6,6 @@ coordinates in [-1, 1]³; outputs are `render.Rendered` with depth in the sampli
 (`space.depth` converts it).
 """
 
-import contextlib
 import math
 
 import torch
@@ -80,13 +79,11 @@ def occupied_samples_eager(origins, dirs, u, space, occupied):
 occupied_samples = CpuCompiled(occupied_samples_eager)
 
 
-def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field, baked=None):
-    """Colour at the samples `index` (flat indices into the (B, K) samples; from the field's
-    `baked_colour_table()` when given) and the composite of all (`render.composite`): rgb
-    (B, 3), opacity (B,), depth (B,) in u."""
+def shade_eager(points, dirs, w, index, u_start, u_end, sigma, delta, field):
+    """Colour at the samples `index` (flat indices into the (B, K) samples) and the
+    composite of all (`render.composite`): rgb (B, 3), opacity (B,), depth (B,) in u."""
     b, k = w.shape
-    at = points.reshape(-1, 3)[index]
-    colour = field.colour(at, dirs[index // k]) if baked is None else field.baked_colour(at, baked)
+    colour = field.colour(points.reshape(-1, 3)[index], dirs[index // k])
     rgb = torch.zeros(b * k, 3, dtype=colour.dtype, device=colour.device).index_put((index,), colour)
     out = composite(w, rgb.reshape(b, k, 3), u_start, u_end, sigma, delta)
     return out.rgb, out.opacity, out.depth
@@ -113,18 +110,6 @@ class RadianceModel(torch.nn.Module):
         self.exposure = exposure
         self.samples_per_ray = samples_per_ray
         self.importance_samples = importance_samples
-        self.baked = None  # the field's baked colour table inside `baked_colours`
-
-    @contextlib.contextmanager
-    def baked_colours(self):
-        """Rendering inside looks colour up in the field's baked table
-        (`Field.baked_colour_table`, made once on entry): for many chunks of a field that does
-        not change meanwhile (an image). Outside, the field's colour is evaluated as it is."""
-        previous, self.baked = self.baked, self.field.baked_colour_table()
-        try:
-            yield
-        finally:
-            self.baked = previous
 
     @property
     def n_coarse(self) -> int:
@@ -224,7 +209,7 @@ class RadianceModel(torch.nn.Module):
             points, sigma, delta = midpoint_samples(*rays, u_start, u_end, valid, self.space, self.field)
         w = compositing_weights(sigma, delta)
         needs_colour = torch.nonzero((w > COLOUR_WEIGHT_THRESHOLD).reshape(-1))[:, 0]  # never padding: σ = Δ = 0
-        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field, self.baked)
+        rgb, opacity, depth = shade(points, dirs, w, needs_colour, u_start, u_end, sigma, delta, self.field)
         if ratio is not None:
             rgb = expose(rgb, ratio, shutter, self.exposure)
         return Rendered(rgb, opacity, depth, w, u_start, u_end)

@@ -39,20 +39,19 @@ def render_image(
     rgb = torch.empty(h * w, 3)
     opacity = torch.empty(h * w)
     depth = torch.empty(h * w)
-    with model.baked_colours():
-        for start in range(0, h * w, chunk):
-            pixels = torch.arange(start, min(start + chunk, h * w))
-            origins, dirs = view_rays(cameras, index, pixels)
-            n = len(pixels)
-            r = None if ratio is None else torch.full((n,), float(ratio))
-            s = None if shutter is None else torch.full((n,), int(shutter), dtype=torch.long)
-            out = model.render_chunks(origins, dirs, r, s, chunk=chunk)
-            rgb[pixels], opacity[pixels] = out["rgb"].cpu(), out["opacity"].cpu()
-            u = out["depth"].cpu()
-            if not depth_in_u:
-                with torch.no_grad():
-                    u = model.space.depth(model.space.prepare(origins, dirs), u)
-            depth[pixels] = u
+    for start in range(0, h * w, chunk):
+        pixels = torch.arange(start, min(start + chunk, h * w))
+        origins, dirs = view_rays(cameras, index, pixels)
+        n = len(pixels)
+        r = None if ratio is None else torch.full((n,), float(ratio))
+        s = None if shutter is None else torch.full((n,), int(shutter), dtype=torch.long)
+        out = model.render_chunks(origins, dirs, r, s, chunk=chunk)
+        rgb[pixels], opacity[pixels] = out["rgb"].cpu(), out["opacity"].cpu()
+        u = out["depth"].cpu()
+        if not depth_in_u:
+            with torch.no_grad():
+                u = model.space.depth(model.space.prepare(origins, dirs), u)
+        depth[pixels] = u
     return {
         "rgb": rgb.reshape(h, w, 3).numpy(),
         "opacity": opacity.reshape(h, w).numpy(),

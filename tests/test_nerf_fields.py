@@ -198,22 +198,6 @@ def test_field_outputs_are_finite_and_positive():
     ).shape == (0, 3)
 
 
-def test_baked_colour_table_gives_the_field_colour():
-    """A dense colour grid's table through the head's linear map, interpolated, is the head
-    applied to the interpolated features (trilinear weights sum to 1), points outside the
-    cube included; there is none for a view-dependent head or another encoder."""
-    g = torch.Generator().manual_seed(3)
-    field = make_field((12, 10, 8), density="grid", colour="grid", colour_components=3, generator=g)
-    with torch.no_grad():
-        field.colour_encoder.table.add_(torch.randn(field.colour_encoder.table.shape, generator=g))
-    p = torch.rand(500, 3, generator=g) * 2.4 - 1.2
-    d = torch.randn(500, 3, generator=g)
-    with torch.no_grad():
-        torch.testing.assert_close(field.baked_colour(p, field.baked_colour_table()), field.colour(p, d))
-    assert make_field((8, 8, 8), colour="grid", colour_components=3, sh_degree=1).baked_colour_table() is None
-    assert make_field((8, 8, 8), colour="vm", colour_components=4).baked_colour_table() is None
-
-
 def test_hdr_colour_is_unbounded_above_but_finite():
     raw = torch.tensor([0.0, 10.0, 1e6], requires_grad=True)
     c = hdr_colour(raw)

@@ -136,9 +136,10 @@ def test_inference_renders_what_the_training_forward_renders():
 
 
 def test_an_image_renders_the_field_as_it_is_after_a_training_step():
-    """`render_image` bakes the colour table for its chunks (`RadianceModel.baked_colours`); after
-    a fused Adam step (which updates the tables in place without bumping their version
-    counters) the next image shows the updated field, as the eager no-gradient forward does."""
+    """Nothing that rendering derives from the field outlives a training step: after a fused
+    Adam step (which updates the tables in place without bumping their version counters, so
+    a cache keyed on them goes stale) `render_image` shows the updated field, as the eager
+    no-gradient forward does."""
     from nerf.fields import make_field
     from nerf.model import RadianceModel
     from nerf.rays import Cameras, ContractedSpace

@@ -103,21 +103,6 @@ class Field(torch.nn.Module):
     def colour(self, points, dirs):
         return self.head(self.colour_encoder(points), dirs)
 
-    @torch.no_grad()
-    def baked_colour_table(self):
-        """For rendering a dense colour grid seen through a view-independent head: the grid's
-        table through the head's linear map, (M, 3) (else None). Trilinear weights sum to 1,
-        so interpolating it equals the head applied to the interpolated features, and a colour
-        is one lookup (`baked_colour`). A copy: make it again after the field changes."""
-        grid, basis = self.colour_encoder, self.head.basis
-        if not (isinstance(grid, GridFeatures) and self.head.sh_degree == 0):
-            return None
-        return torch.addmm(basis.bias, grid.table, basis.weight.T)
-
-    def baked_colour(self, points, table):
-        """`colour` from `baked_colour_table()`'s table."""
-        return self.head.activation(self.colour_encoder.lookup(table, points), self.head.shift)
-
     def parameter_groups(self) -> dict:
         d, c = self.density_encoder.parameter_groups(), self.colour_encoder.parameter_groups()
         return {"density": d["grid"], "grid": c["grid"], "net": d["net"] + c["net"] + list(self.head.parameters())}

@@ -36,12 +36,6 @@ class GridFeatures(torch.nn.Module):
         index, weight = volume_lookup(points, self.resolution)
         return interpolate(self.table, index, weight)
 
-    def lookup(self, table, points):
-        """`forward` without gradients, on another table (M, C') laid out as this grid's."""
-        if torch.compiler.is_compiling():
-            return trilinear_eager(table, points, *self.vertices)
-        return trilinear(table, points, *self.vertices)
-
     def parameter_groups(self) -> dict:
         return {"grid": [self.table], "net": []}
 
