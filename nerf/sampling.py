@@ -151,12 +151,11 @@ def split_at_eager(u_start, u_end, valid, cuts):
     """The kept intervals (B, K) split at `cuts` (B, n), positions inside them, sorted: returns
     the pieces' u_start, u_end, valid, the index (into K) of the interval each lies in, and
     whether it is that whole interval (no cut inside it), (B, K + n) each, sorted along each
-    ray. Every interval start and every cut begins one
-    piece, which ends at the next of them or at its interval's end, whichever comes first;
-    the zero-length pieces (a cut on an interval's start or on another cut) and the padding
-    are marked invalid and set to the empty interval [1, 1]. The two sorted rows are merged
-    by counting (each element's place is its index plus how many of the other row precede
-    it), not sorted."""
+    ray. Every interval start and every cut begins one piece, which ends at the next of them
+    or at its interval's end, whichever comes first; the zero-length pieces (a cut on an
+    interval's start or on another cut) and the padding are marked invalid and set to the
+    empty interval [1, 1]. The two sorted rows are merged by counting (each element's place
+    is its index plus how many of the other row precede it), not sorted."""
     big = torch.finfo(u_start.dtype).max
     starts = torch.where(valid, u_start, torch.full_like(u_start, big)).contiguous()
     cuts = cuts.contiguous()
