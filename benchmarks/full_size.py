@@ -2,7 +2,9 @@
 
 The capture is `rawtool synth --from-photos` of real 12 MP photos (default: the 23 iPhone 7
 frames of ../shared/data/multiview/monstree, 4032×3024, `--orientation stored`: the sensor's
-landscape pixels, as the phone's DNGs hold them), so that COLMAP has real geometry to match.
+landscape pixels, as the phone's DNGs hold them), so that COLMAP has real geometry to match;
+or, with `--preset P`, a procedural capture of `--views` frames (40 by default) at 4032×3024
+(`synth --preset P --width 4032 --height 3024`), for a capture larger than the photos allow.
 Every stage runs as `python -m rawtool STAGE` in its own process, as a user runs it; for each
 the script prints wall seconds, peak resident memory (the process's own, from wait4), the bytes
 the stage wrote (its folder), and for `train` the seconds from launch to its first training step
@@ -14,7 +16,7 @@ one), and the time 60 frames take at that rate. It then checks the issue's goals
 RSS ≤ 6 GiB in every stage, a 12 MP view rendered in ≤ 3 minutes, train's first step within
 30 s of launch.
 
-    python benchmarks/full_size.py [--photos DIR] [--views N] [--budget 120] [--root DIR]
+    python benchmarks/full_size.py [--photos DIR | --preset 360] [--views N] [--budget 120] [--root DIR]
                                    [--max-image-size 1600] [--threads N] [--stages train,render]
                                    [--path-frames 60]
 
@@ -74,7 +76,8 @@ def run_stage(args: list[str], env: dict, watch: Path | None = None) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--photos", type=Path, default=DEFAULT_PHOTOS, help="Folder of 12 MP photos.")
-    ap.add_argument("--views", type=int, default=None, help="Use N of the photos (spread evenly).")
+    ap.add_argument("--preset", default=None, help="A procedural capture of this synth preset instead of photos.")
+    ap.add_argument("--views", type=int, default=None, help="Use N of the photos (spread evenly); --preset: 40.")
     ap.add_argument("--budget", type=float, default=120.0, help="train --time-budget seconds.")
     ap.add_argument("--max-image-size", type=int, default=1600, help="poses --max-image-size.")
     ap.add_argument("--threads", type=int, default=None, help="OMP/torch threads (default: all CPUs).")
@@ -87,7 +90,7 @@ def main() -> None:
         raise SystemExit(f"--stages: choose among {', '.join(STAGES)}")
     if stages != list(STAGES) and not args.root:
         raise SystemExit("--stages: needs --root, the scene whose other stages ran")
-    if not args.photos.is_dir():
+    if not args.preset and not args.photos.is_dir():
         raise SystemExit(f"{args.photos}: no such folder (../shared/data is beside the repository in dev sessions)")
     env = dict(os.environ)
     if args.threads:
@@ -97,9 +100,14 @@ def main() -> None:
     s = str(scene)
     rows = []
     try:
-        synth = ["synth", s, "--from-photos", str(args.photos), "--orientation", "stored", "--iso", "1600", "--force"]
+        if args.preset:
+            synth = ["synth", s, "--preset", args.preset, "--views", str(args.views or 40)]
+            synth += ["--width", "4032", "--height", "3024", "--force"]
+        else:
+            synth = ["synth", s, "--from-photos", str(args.photos), "--orientation", "stored", "--iso", "1600"]
+            synth += ["--force"] + (["--views", str(args.views)] if args.views else [])
         steps = [
-            ("synth", synth + (["--views", str(args.views)] if args.views else []), ("synth", "raw", "images")),
+            ("synth", synth, ("synth", "raw", "images")),
             ("ingest", ["ingest", s], ("ingest",)),
             ("poses", ["poses", s, "--force", "--max-image-size", str(args.max_image_size)], ("poses",)),
             ("bounds", ["bounds", s], ("bounds",)),

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from rawtool.raw import kernels
 from rawtool.synth import cameras, render, textures
 from rawtool.synth.world import Box, Plane, Sphere, World, is_visible, make_world
 
@@ -240,6 +241,19 @@ def test_supersampling_is_the_mean_of_subpixel_renders(forward_world):
     _, centre_depth = render.render_view(forward_world, camera, supersample=1)
     assert np.array_equal(depth, centre_depth)
     assert not np.allclose(rgb, subpixel[0][0])  # the sub-pixel renders differ
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_a_view_rendered_in_bands_equals_it_rendered_at_once(forward_world, threads):
+    camera = cameras.forward_facing_cameras(2, 40, 31)[1]
+    whole = render.render_view(forward_world, camera, coverage=True, band_rays=1 << 30)
+    previous = kernels.set_num_threads(threads)
+    try:  # 7 rows a band (7 · 40 · 4 rays): the last band holds 3 rows
+        banded = render.render_view(forward_world, camera, coverage=True, band_rays=7 * 40 * 4)
+    finally:
+        kernels.set_num_threads(previous)
+    for a, b in zip(whole, banded, strict=True):
+        assert a.shape[:2] == (31, 40) and np.array_equal(a, b)
 
 
 def test_emitters_are_100_to_1000_times_the_diffuse_radiance(forward_world):

@@ -100,13 +100,13 @@ def camera_from_fov(c2w, width: int, height: int, fov_deg: float) -> Camera:
     )
 
 
-def camera_rays(camera: Camera, offsets) -> tuple[np.ndarray, np.ndarray]:
-    """World-space rays through every pixel, shifted by sub-pixel `offsets` (S×2, (du, dv)
-    from the pixel centre). Returns (origin (3,), directions H×W×S×3) with camera-frame
-    z-component 1."""
+def camera_rays(camera: Camera, offsets, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """World-space rays through every pixel of image `rows`, shifted by sub-pixel `offsets`
+    (S×2, (du, dv) from the pixel centre). Returns (origin (3,), directions H×W×S×3, H the
+    rows') with camera-frame z-component 1."""
     offsets = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
     u = np.arange(camera.width) + 0.5
-    v = np.arange(camera.height) + 0.5
+    v = np.arange(camera.height)[rows] + 0.5
     x = (u[None, :, None] + offsets[None, None, :, 0] - camera.cx) / camera.fx
     y = (v[:, None, None] + offsets[None, None, :, 1] - camera.cy) / camera.fy
     x, y = np.broadcast_arrays(x, y)

@@ -10,6 +10,7 @@ their constant radiance and light nothing.
 
 import numpy as np
 
+from rawtool.raw import kernels
 from rawtool.synth.cameras import camera_rays
 from rawtool.synth.textures import sample_bilinear
 
@@ -81,21 +82,33 @@ def shade(world, origin, dirs, t, index) -> np.ndarray:
     return rgb
 
 
-def render_view(world, camera, supersample: int = 2, coverage: bool = False) -> tuple:
+def render_rows(world, camera, offsets, rows: slice) -> tuple:
+    """`render_view`'s (rgb, depth, coverage) of image `rows` with sub-pixel `offsets`."""
+    primitives = world.surfaces + world.emitters
+    origin, dirs = camera_rays(camera, offsets, rows)
+    shape = dirs.shape[:2]
+    dirs = dirs.reshape(-1, 3)
+    t, index = first_hit(primitives, origin, dirs)
+    rgb = shade(world, origin, dirs, t, index).reshape(*shape, -1, 3)
+    _, centre_dirs = camera_rays(camera, np.zeros((1, 2)), rows)
+    depth, _ = first_hit(primitives, origin, centre_dirs.reshape(-1, 3))
+    hit = (index >= 0).reshape(*shape, -1)
+    return rgb.mean(axis=2), depth.reshape(shape).astype(np.float32), hit.mean(axis=2).astype(np.float32)
+
+
+def render_view(world, camera, supersample: int = 2, coverage: bool = False, band_rays: int = 1 << 20) -> tuple:
     """The clean view of `world` from `camera`: (rgb H×W×3, the mean radiance of
     supersample² stratified sub-pixel rays per pixel; depth H×W, the z-depth of the first
     hit of each pixel-centre ray, inf where it hits nothing), both float32; with `coverage`
     also the fraction (H×W float32) of each pixel's sub-pixel rays that hit a surface or an
-    emitter (the foreground of a scene with nothing behind its objects)."""
-    primitives = world.surfaces + world.emitters
-    origin, dirs = camera_rays(camera, subpixel_offsets(supersample))
-    dirs = dirs.reshape(-1, 3)
-    t, index = first_hit(primitives, origin, dirs)
-    rgb = shade(world, origin, dirs, t, index).reshape(camera.height, camera.width, -1, 3)
-    _, centre_dirs = camera_rays(camera, np.zeros((1, 2)))
-    depth, _ = first_hit(primitives, origin, centre_dirs.reshape(-1, 3))
-    out = (rgb.mean(axis=2), depth.reshape(camera.height, camera.width).astype(np.float32))
-    if coverage:
-        hit = (index >= 0).reshape(camera.height, camera.width, -1)
-        out = (*out, hit.mean(axis=2).astype(np.float32))
-    return out
+    emitter (the foreground of a scene with nothing behind its objects). Rendered in bands of
+    rows of about `band_rays` rays each, one per thread at a time (`kernels.in_bands`), so
+    memory stays bounded at any image size (a 12 MP view at once held ~7 GB)."""
+    offsets = subpixel_offsets(supersample)
+    rows = max(1, band_rays // (camera.width * len(offsets)))
+    bands = [slice(r, min(r + rows, camera.height)) for r in range(0, camera.height, rows)]
+    parts = kernels.in_bands(
+        lambda a, b: [render_rows(world, camera, offsets, band) for band in bands[a:b]], 0, len(bands)
+    )
+    rgb, depth, hit = (np.concatenate([band[k] for part in parts for band in part]) for k in range(3))
+    return (rgb, depth, hit) if coverage else (rgb, depth)
