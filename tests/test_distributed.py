@@ -74,10 +74,11 @@ def scene(tmp_path_factory):
 def two_ranks(scene, tmp_path_factory):
     """The 2 ranks' files, and one process's straight run on the same seed and batch."""
     out = tmp_path_factory.mktemp("ranks")
-    os.environ.setdefault("NERF_COMPILE", "0")  # seconds of TorchInductor per process, for tiny grids
-    os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
-    mp.spawn(rank_main, args=(free_port(), scene.data, scene.space, str(out)), nprocs=2)
-    train(scene.data, scene.space, CFG, out / "one")
+    with pytest.MonkeyPatch.context() as env:  # for these runs only, not the tests after them
+        env.setenv("NERF_COMPILE", os.environ.get("NERF_COMPILE", "0"))  # TorchInductor's seconds per process
+        env.setenv("GLOO_SOCKET_IFNAME", os.environ.get("GLOO_SOCKET_IFNAME", "lo"))
+        mp.spawn(rank_main, args=(free_port(), scene.data, scene.space, str(out)), nprocs=2)
+        train(scene.data, scene.space, CFG, out / "one")
     return out
 
 
