@@ -247,17 +247,19 @@ class RawView:
     """A view as `write_raw_view` wrote it."""
 
     record: dict  # its entry in gt/cameras.json (name, exposure_time, exposure_scale, miscalibration)
-    dn: np.ndarray  # H×W uint16 digital numbers, as in its DNG
     snr: float  # mean signal over the noise σ at that signal
+    saturated: int  # pixels at the white level
 
 
 def write_raw_view(
     w: StageWriter, name: str, linear: np.ndarray, sensor: Sensor, cfg: Preset, i: int, rng: np.random.Generator
-) -> RawView:
+) -> tuple[RawView, np.ndarray]:
     """The per-view raw pipeline of both scene sources: view i's linear sRGB radiance through
     the lens PSF, unprocessed to camera RGB at its exposure (the ground truth), then
     miscalibrated, mosaicked, noisy, quantised, with the sensor artefacts asked for; writes its
-    DNG, its ground truth (`gt/linear/NAME.exr`) and preview."""
+    DNG, its ground truth (`gt/linear/NAME.exr`) and preview. Returns the view's summary and its
+    H×W uint16 digital numbers (as in the DNG; not kept in the summary, so a 12 MP burst's
+    summaries stay small)."""
     shutter, scale, miscal = view_exposure(cfg, i)
     if cfg.optics_blur > 0:  # a real sensor sees the scene through the lens's PSF
         linear = gaussian_blur(linear, cfg.optics_blur)
@@ -290,7 +292,8 @@ def write_raw_view(
     write_png(w.path("preview", view=name), preview)
     mean = float(expected.mean())
     record = {"name": name, "exposure_time": shutter, "exposure_scale": scale, "miscalibration": miscal.tolist()}
-    return RawView(record, dn, mean / float(np.sqrt(sensor.shot * max(mean, 0) + sensor.read)))
+    snr = mean / float(np.sqrt(sensor.shot * max(mean, 0) + sensor.read))
+    return RawView(record, snr, int((dn >= cfg.white_level).sum())), dn
 
 
 def foreground_mask(coverage: np.ndarray) -> np.ndarray:
@@ -359,7 +362,7 @@ def sensor_figures(cfg: Preset, views: list[RawView]) -> dict:
         "width": cfg.width,
         "height": cfg.height,
         "mean_snr": float(np.mean([v.snr for v in views])),
-        "saturated_pixels": int(sum(int((v.dn >= cfg.white_level).sum()) for v in views)),
+        "saturated_pixels": sum(v.saturated for v in views),
     }
 
 
@@ -384,23 +387,21 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
 
     config = {**opts.config(), "resolved": json.loads(json.dumps(asdict(cfg)))}
     with StageWriter(scene, "synth", config, targets=("raw", "images")) as w:
-        views, depths = [], []
+        views = []
         for i, cam in enumerate(progress_bar(cameras, "synth", "view", progress)):
             name = view_name(i)
             rgb, depth, coverage = render_view(world, cam, coverage=True)
-            view = write_raw_view(w, name, rgb, sensor, cfg, i, rng)
+            view, dn = write_raw_view(w, name, rgb, sensor, cfg, i, rng)
             if masks:
                 write_png(w.path("mask", view=name), foreground_mask(coverage))
-            jpeg_rgb = linear_rgb(view.dn, sensor.pattern, sensor.raw_to_rgb, (sensor.black, cfg.white_level)).numpy()
+            jpeg_rgb = linear_rgb(dn, sensor.pattern, sensor.raw_to_rgb, (sensor.black, cfg.white_level)).numpy()
             display, _ = tonemap(gaussian_blur(jpeg_rgb, cfg.jpeg_blur), bits=8)
             write_jpeg(w.dir("images") / f"{name}.jpg", display)
             write_exr(w.path("depth", view=name), depth)
             seen = depth[np.isfinite(depth)]
             view.record.update(camera=cam.to_json(), depth_range=[float(seen.min()), float(seen.max())])
-            depths.append(seen)
             views.append(view)
         records = [v.record for v in views]
-        all_depth = np.concatenate([d.ravel() for d in depths])
         ground_truth = (
             "linear/*.exr: clean camera RGB at each view's normalised raw scale, through "
             f"the optics (Gaussian PSF, σ = {cfg.optics_blur} px), before noise and before the fast-shutter "
@@ -427,7 +428,8 @@ def run(scene: Scene, opts: SynthOptions | None = None, progress: bool = True) -
             else "no shipped poses: `rawtool poses` runs COLMAP",
         )
         w.figures.update(sensor_figures(cfg, views))
-        w.figures.update({"depth_min": float(all_depth.min()), "depth_max": float(all_depth.max())})
+        ranges = np.array([r["depth_range"] for r in records])
+        w.figures.update({"depth_min": float(ranges[:, 0].min()), "depth_max": float(ranges[:, 1].max())})
         manifest = w.commit()
     ship_true_poses(scene, records if opts.true_poses else None)
     return manifest
@@ -583,7 +585,7 @@ def run_photos(scene: Scene, opts: SynthOptions, progress: bool = True) -> dict:
         views, copied = [], 0
         for i, photo in enumerate(progress_bar(photos, "synth", "photo", progress)):
             linear = photo_to_linear(photo, size)
-            view = write_raw_view(w, photo.name, linear, sensor, cfg, i, rng)
+            view, _ = write_raw_view(w, photo.name, linear, sensor, cfg, i, rng)
             view.record["photo"] = photo.path.name
             jpeg = w.dir("images") / f"{photo.name}.jpg"
             if copies_photo(photo, size):
