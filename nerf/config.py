@@ -69,3 +69,7 @@ class TrainConfig:
     log_every: int = 50
     eval_every_s: float = 30.0  # training seconds between `evaluate` calls (0: only at the end)
     checkpoint_every_s: float = 30.0  # training seconds between checkpoints (always one at the end)
+    # ... and at least the last checkpoint's wall time / this apart, so that writing them takes
+    # at most this share of training (a 12 MP model's 640 MB took ~6 s each: 20 % of a run
+    # checkpointing every 30 s); 0: no such limit
+    checkpoint_overhead: float = 0.05

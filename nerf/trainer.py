@@ -406,7 +406,7 @@ def save_checkpoint(path: Path, state: dict) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        if hashlib.sha256(tmp.read_bytes()).digest() != hashlib.sha256(data).digest():
+        if tmp.read_bytes() != data:
             raise OSError(errno.EIO, "the checkpoint read back differs from what was written", str(tmp))
         if path.exists():
             os.replace(path, previous)
@@ -576,10 +576,13 @@ def train(
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
     last_eval = last_ckpt = seconds
+    ckpt_interval = cfg.checkpoint_every_s
 
     def checkpoint():
+        nonlocal ckpt_interval
         if rank > 0:
             return
+        started = time.perf_counter()
         save_checkpoint(
             ckpt_path,
             {
@@ -599,6 +602,8 @@ def train(
                 "reference_shutter": data.reference_shutter,
             },
         )
+        if cfg.checkpoint_overhead > 0:
+            ckpt_interval = max(cfg.checkpoint_every_s, (time.perf_counter() - started) / cfg.checkpoint_overhead)
 
     def run_evaluation():
         nonlocal heldout
@@ -669,7 +674,7 @@ def train(
                 if progress is not None:
                     progress(row)
             requested = stop.requested if world == 1 else stopping > 0
-            if finished or requested or seconds - last_ckpt >= cfg.checkpoint_every_s:
+            if finished or requested or seconds - last_ckpt >= ckpt_interval:
                 checkpoint()
                 last_ckpt = seconds
             if requested:

@@ -5,6 +5,7 @@ import csv
 import math
 import os
 import signal
+import time
 from dataclasses import replace
 
 import pytest
@@ -144,7 +145,7 @@ def test_a_damaged_checkpoint_resumes_from_the_previous_one(small_scene, tmp_pat
     `checkpoint.prev.pt` step 19. The first damaged (a flipped byte, which torch itself loads,
     or a truncation), training resumes from the second, named in one line, and ends with the
     model of an uninterrupted run."""
-    cfg = replace(SMALL, checkpoint_every_s=0.0)
+    cfg = replace(SMALL, checkpoint_every_s=0.0, checkpoint_overhead=0.0)
     straight = train(small_scene.data, small_scene.space, cfg, tmp_path / "straight")
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
@@ -164,6 +165,26 @@ def test_a_damaged_checkpoint_resumes_from_the_previous_one(small_scene, tmp_pat
     a, b = straight.model.state_dict(), resumed.model.state_dict()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_slow_checkpoints_are_spaced_to_their_share_of_training(small_scene, tmp_path, monkeypatch):
+    """A checkpoint that takes 50 ms of wall time, with `checkpoint_overhead` 0.5, comes at
+    most once per 0.1 training seconds (and at the end), not after every step as
+    `checkpoint_every_s=0` alone would have it."""
+    written = []
+    save = trainer_module.save_checkpoint
+
+    def slow_save(path, state):
+        time.sleep(0.05)
+        written.append(state["seconds"])
+        save(path, state)
+
+    monkeypatch.setattr(trainer_module, "save_checkpoint", slow_save)
+    cfg = replace(SMALL, steps=60, checkpoint_every_s=0.0, checkpoint_overhead=0.5)
+    result = train(small_scene.data, small_scene.space, cfg, tmp_path)
+    gaps = [b - a for a, b in zip(written[:-2], written[1:-1])]  # the last one is the end's
+    assert len(written) < result.step / 2 and written[-1] == result.wall_s
+    assert min(gaps) >= 0.1
 
 
 def test_checkpoints_hold_only_plain_data_and_refuse_code(small_scene, tmp_path):
