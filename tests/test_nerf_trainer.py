@@ -184,7 +184,7 @@ def test_slow_checkpoints_are_spaced_to_their_share_of_training(small_scene, tmp
     result = train(small_scene.data, small_scene.space, cfg, tmp_path)
     gaps = [b - a for a, b in zip(written[:-2], written[1:-1])]  # the last one is the end's
     assert len(written) < result.step / 2 and written[-1] == result.wall_s
-    assert min(gaps) >= 0.1
+    assert all(gap >= 0.1 for gap in gaps)
 
 
 def test_checkpoints_hold_only_plain_data_and_refuse_code(small_scene, tmp_path):
