@@ -33,7 +33,7 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     extrapolates: it is the end of the camera path). Steps, not seconds, so that the floor does
     not move with the machine's load: 20.86 dB here (twice, to 1e-5), ~40 s on 2 cores (the demo
     preset's 24 views at 240×180 pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
-    opts = train.TrainOptions(steps=250, time_budget=None, eval_every_s=5.0)
+    opts = train.TrainOptions(steps=250, time_budget=None, eval_every_s=2.0)  # the first early on a fast host too
     m = train.run(posed, opts, progress=True)  # the bar is fed every row (hidden off a TTY)
     f, d = m["figures"], m["decisions"]
     assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
