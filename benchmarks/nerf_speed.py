@@ -6,8 +6,9 @@
    raw data of `rawtool synth --preset demo --true-poses` (or `--preset dark`): its true
    cameras are shipped as `poses_bounds.npy`, which `poses` reads instead of running COLMAP.
    Held-out PSNR against the clean ground truth (affine-aligned sRGB, eqs. 29-30) every
-   `--eval-every` training seconds, the noisy input's PSNR, throughput, the learned exposure
-   gains when the scene has several shutter speeds, and the peak resident memory.
+   `--eval-every` training seconds (all of them: `eval_overhead` 0), the noisy input's PSNR,
+   throughput, the learned exposure gains when the scene has several shutter speeds, and the
+   peak resident memory.
 
     python benchmarks/nerf_speed.py [--fields] [--preset demo] [--budget 180] [--threads 2]
                                     [--scene DIR] [--set KEY=VALUE ...]
@@ -111,8 +112,10 @@ def main():
         scene = make_scene(args.scene or Path(tmp) / args.preset, args.preset)
         settings = train.parse_settings(args.set)
         own = {k: settings.pop(k) for k in list(settings) if k in train.TrainOptions.__dataclass_fields__}
+        every = {"eval_overhead": 0.0}  # every point of the curve, whatever its scoring costs
         opts = train.TrainOptions(
-            **{"steps": 10**9, "time_budget": args.budget, "eval_every_s": args.eval_every, **own, "trainer": settings}
+            **{"steps": 10**9, "time_budget": args.budget, "eval_every_s": args.eval_every, **own},
+            trainer={**every, **settings},
         )
         t0 = time.perf_counter()
         m = train.run(scene, opts, progress=False)

@@ -5,7 +5,8 @@ Real photo sets (`../shared/data/multiview`) unprocessed into raw scenes with gr
 scores ~14-15 dB and nearly clean (`--no-noise`: the field's ceiling), and the `360` preset;
 each through ingest → poses (COLMAP; the preset's true poses) → bounds → train → eval.
 RawNeRF and the LDR-NeRF baseline (`--mode ldr`) train alike for `--budget` seconds; the
-held-out views are scored at full size every `--eval-every` training seconds (affine-aligned
+held-out views are scored at full size every `--eval-every` training seconds (not thinned
+to `eval_overhead`'s share of the run, as `rawtool train` thins them; affine-aligned
 sRGB PSNR and SSIM against the clean truth, eqs. 29-30, as `rawtool eval`), and `rawtool
 eval` writes the panels (noisy input | LDR baseline | RawNeRF | truth) at the end.
 
@@ -76,7 +77,13 @@ def run_scene(root: Path, name: str, budget: float, every: float, settings: dict
     results = []
     for mode in SCENES[name][2]:
         opts = train.TrainOptions(
-            steps=10**9, time_budget=budget, eval_every_s=every, eval_pixels=0, mode=mode, **own, trainer=settings
+            steps=10**9,
+            time_budget=budget,
+            eval_every_s=every,
+            eval_pixels=0,
+            mode=mode,
+            **own,
+            trainer={"eval_overhead": 0.0, **settings},  # the whole curve, whatever its scoring costs
         )
         t0 = time.perf_counter()
         m = train.run(scene, opts, progress=False)

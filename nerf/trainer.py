@@ -104,6 +104,9 @@ class TrainResult:
     heldout_psnr: float | None
     heldout_ssim: float | None
     checkpoint: Path
+    # wall seconds beside the training steps, and how many: warm_up_s, evaluation_s, evaluations,
+    # checkpoint_s, checkpoints (this process's, a resumed run's since it resumed)
+    overhead: dict
 
 
 def mse_to_psnr(mse: float) -> float:
@@ -560,7 +563,8 @@ def train(
         model = build_model(cfg, space, data.n_shutters, data.reference_shutter, state["resolution"])
         model.load_state_dict(state["model"])
         optimizer = make_optimizer(cfg, model, row_sparse=world == 1)
-        optimizer.load_state_dict(state["optimizer"])
+        if "optimizer" in state:  # absent from a finished run's checkpoint: nothing is left to train
+            optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         step, seconds, skipped, totals = state["step"], state["seconds"], state["skipped"], state["totals"]
         occupied, heldout = state["occupied"], state["heldout"]
@@ -576,9 +580,19 @@ def train(
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
     last_eval = last_ckpt = seconds
-    ckpt_interval = cfg.checkpoint_every_s
+    ckpt_interval, eval_interval, cheapest = cfg.checkpoint_every_s, cfg.eval_every_s, math.inf
+    overhead = {"warm_up_s": 0.0, "evaluation_s": 0.0, "evaluations": 0, "checkpoint_s": 0.0, "checkpoints": 0}
 
-    def checkpoint():
+    def spent(kind: str, started: float) -> float:
+        """Add the wall time since `started` to `overhead[kind_s]`, count it, return it."""
+        wall = time.perf_counter() - started
+        overhead[f"{kind}_s"] += wall
+        overhead[f"{kind}s"] += 1
+        return wall
+
+    def checkpoint(final: bool):
+        """Save the run; the final checkpoint leaves out Adam's moments (two thirds of a dense
+        model's bytes), which only a resumed run needs."""
         nonlocal ckpt_interval
         if rank > 0:
             return
@@ -588,7 +602,7 @@ def train(
             {
                 "model": model.state_dict(),
                 "resolution": model.field.resolution,
-                "optimizer": optimizer.state_dict(),
+                **({} if final else {"optimizer": optimizer.state_dict()}),
                 "generator": generator.get_state(),
                 "step": step,
                 "seconds": seconds,
@@ -602,19 +616,26 @@ def train(
                 "reference_shutter": data.reference_shutter,
             },
         )
+        wall = spent("checkpoint", started)
         if cfg.checkpoint_overhead > 0:
-            ckpt_interval = max(cfg.checkpoint_every_s, (time.perf_counter() - started) / cfg.checkpoint_overhead)
+            ckpt_interval = max(cfg.checkpoint_every_s, wall / cfg.checkpoint_overhead)
 
     def run_evaluation():
-        nonlocal heldout
+        nonlocal heldout, eval_interval, cheapest
         if evaluate is not None and rank == 0:
+            started = time.perf_counter()
             model.eval()
             scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
+            cheapest = min(spent("evaluation", started), cheapest)  # the first also compiles the render loops
+            if cfg.eval_overhead > 0:
+                eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
         return heldout
 
+    started = time.perf_counter()
     warm_up(model, data, optimizer, cfg.device)
+    overhead["warm_up_s"] = time.perf_counter() - started
     with StopRequest() as stop:
         while progress_fraction(cfg, step, seconds) < 1.0:
             t0 = time.perf_counter()
@@ -664,7 +685,7 @@ def train(
                 seconds = distributed.from_rank0(seconds)
             finished = progress_fraction(cfg, step, seconds) >= 1.0
             evaluated = None
-            if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= cfg.eval_every_s):
+            if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= eval_interval):
                 evaluated, last_eval = run_evaluation(), seconds
             if step % cfg.log_every == 0 or finished or evaluated is not None:
                 row = format_row(step, seconds, totals, evaluated, optimizer.param_groups[0]["lr"], skipped, occupied)
@@ -675,11 +696,11 @@ def train(
                     progress(row)
             requested = stop.requested if world == 1 else stopping > 0
             if finished or requested or seconds - last_ckpt >= ckpt_interval:
-                checkpoint()
+                checkpoint(final=finished)
                 last_ckpt = seconds
             if requested:
                 raise KeyboardInterrupt
     if rank == 0:
         (out_dir / PREVIOUS).unlink(missing_ok=True)  # the final checkpoint is written in full
     scores = heldout or {}
-    return TrainResult(model, step, seconds, skipped, scores.get("psnr"), scores.get("ssim"), ckpt_path)
+    return TrainResult(model, step, seconds, skipped, scores.get("psnr"), scores.get("ssim"), ckpt_path, overhead)

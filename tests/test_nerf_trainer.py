@@ -167,6 +167,43 @@ def test_a_damaged_checkpoint_resumes_from_the_previous_one(small_scene, tmp_pat
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
 
 
+def test_the_final_checkpoint_leaves_out_adams_moments_and_resumes_to_the_end(small_scene, tmp_path):
+    """A checkpoint mid-run holds the optimizer's state, the finished run's does not; training
+    "resumed" from the finished checkpoint takes no step and returns the same model."""
+    cfg = replace(SMALL, checkpoint_every_s=0.0, checkpoint_overhead=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        train(small_scene.data, small_scene.space, cfg, tmp_path, progress=interrupt_at(20))
+    middle = torch.load(tmp_path / CHECKPOINT, weights_only=True)
+    done = train(small_scene.data, small_scene.space, cfg, tmp_path)
+    final = torch.load(done.checkpoint, weights_only=True)
+    assert "optimizer" in middle and middle["step"] == 20 and "optimizer" not in final
+    again = train(small_scene.data, small_scene.space, cfg, tmp_path)
+    assert again.step == done.step == 40 and again.overhead["evaluations"] == 0
+    for k, v in done.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k]), k
+
+
+def test_slow_evaluations_are_spaced_to_their_share_of_training(small_scene, tmp_path):
+    """Evaluations taking 50 ms each, with `eval_overhead` 0.5 and `eval_every_s` ~0, come at
+    most once per 0.1 training seconds (and at the end), each counted in the overhead figures."""
+    at = []
+
+    def slow_evaluate(model):
+        time.sleep(0.05)
+        return 20.0
+
+    def log(row):
+        if row["heldout_psnr"]:
+            at.append(float(row["wall_s"]))
+
+    cfg = replace(SMALL, steps=60, eval_every_s=1e-9, eval_overhead=0.5)
+    result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=slow_evaluate, progress=log)
+    gaps = [b - a for a, b in zip(at[:-2], at[1:-1])]  # the last one is the end's
+    assert 2 <= len(at) < result.step / 2 and at[-1] == pytest.approx(result.wall_s, abs=1e-3)
+    assert all(gap >= 0.1 for gap in gaps)
+    assert result.overhead["evaluations"] == len(at) and result.overhead["evaluation_s"] >= 0.05 * len(at)
+
+
 def test_slow_checkpoints_are_spaced_to_their_share_of_training(small_scene, tmp_path, monkeypatch):
     """A checkpoint that takes 50 ms of wall time, with `checkpoint_overhead` 0.5, comes at
     most once per 0.1 training seconds (and at the end), not after every step as

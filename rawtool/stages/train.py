@@ -356,6 +356,19 @@ def block_mean(image: np.ndarray, k: int) -> np.ndarray:
     return blocks.mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
 
 
+def schedule_reason(cfg: TrainConfig) -> str:
+    def spacing(every: float, share: float, what: str, which: str) -> str:
+        rule = f"{what} every {every:g} training seconds"
+        return f"{rule}, at least {1 / share:g}× the {which} one's wall time apart" if share > 0 else rule
+
+    return (
+        spacing(cfg.eval_every_s, cfg.eval_overhead, "held-out scores", "cheapest")
+        + "; "
+        + spacing(cfg.checkpoint_every_s, cfg.checkpoint_overhead, "checkpoints", "last")
+        + "; both once more at the end (this process's counts)"
+    )
+
+
 def eval_size_reason(size: tuple, width: int, height: int) -> str:
     if size == (width, height):
         return "held-out views scored at full size"
@@ -558,9 +571,11 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
     others train beside it (and return None)."""
     from nerf import distributed, trainer
 
+    loading = time.perf_counter()
     with scene.reading(*STAGE.read_folders()):  # held while the data loads, not while it trains
         p = prepare(scene, opts)
         upstream = {scene.rel(f): fingerprint(f) for f in STAGE.inputs(scene)}
+    loading = time.perf_counter() - loading
     data, cfg = p.data, p.config
     if rank > 0:
         trainer.train(data, p.space, cfg, distributed.share(None))
@@ -630,7 +645,14 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         wr.decide(
             "resumed", resumed, "continued from the checkpoint of an interrupted run" if resumed else "a fresh run"
         )
+        wr.decide(
+            "schedule",
+            {"evaluations": result.overhead["evaluations"], "checkpoints": result.overhead["checkpoints"]},
+            schedule_reason(cfg),
+        )
+        wr.timings["load_s"] = round(loading, 2)
         wr.timings["train_s"] = round(result.wall_s, 2)
+        wr.timings.update({k: round(v, 2) for k, v in result.overhead.items() if k.endswith("_s")})
         wr.timings["stage_s"] = round(time.perf_counter() - t0, 2)
         wr.figures.update(
             {
