@@ -170,9 +170,41 @@ class FieldOptimizer:
             self.tables.discard()
 
     def state_dict(self) -> dict:
-        return {"tables": self.tables and self.tables.state_dict(), "dense": self.dense and self.dense.state_dict()}
+        """Both optimisers' states, each moment of a table stored by its nonzero rows (`pack_rows`)."""
+        return {
+            name: o and packed(o.state_dict(), pack_rows)
+            for name, o in (("tables", self.tables), ("dense", self.dense))
+        }
 
     def load_state_dict(self, state: dict) -> None:
         for name, o in (("tables", self.tables), ("dense", self.dense)):
             if o is not None:
-                o.load_state_dict(state[name])
+                o.load_state_dict(packed(state[name], unpack_rows))
+
+
+# Moments with at least this many rows are stored by their nonzero rows.
+PACKED_ROWS = 1 << 16
+
+
+def pack_rows(t: torch.Tensor):
+    """A moment (M, C) as its nonzero rows, {"shape", "rows", "values"}: Adam leaves a row that
+    no step has touched at exactly 0, so the zero rows are restored exactly (`unpack_rows`). A
+    run sees a fraction of a large grid (15 % of the `360` preset's 256³ colour rows by step
+    250), so this is most of a checkpoint's bytes."""
+    if t.dim() != 2 or t.shape[0] < PACKED_ROWS:
+        return t
+    rows = (t != 0).any(dim=1).nonzero().squeeze(1)
+    return {"shape": list(t.shape), "rows": rows, "values": t.index_select(0, rows)}
+
+
+def unpack_rows(t):
+    if not (isinstance(t, dict) and set(t) == {"shape", "rows", "values"}):
+        return t
+    values = t["values"]
+    return torch.zeros(t["shape"], dtype=values.dtype, device=values.device).index_copy_(0, t["rows"], values)
+
+
+def packed(state: dict, convert) -> dict:
+    """An optimiser's `state_dict` with `convert` applied to each moment of its per-param state."""
+    per_param = {k: {name: convert(v) for name, v in entry.items()} for k, entry in state["state"].items()}
+    return {**state, "state": per_param}

@@ -105,3 +105,27 @@ def test_field_optimizer_round_trips_its_state():
     again.load_state_dict(opt.state_dict())
     torch.testing.assert_close(again.tables.state[table]["exp_avg"], opt.tables.state[table]["exp_avg"])
     assert [g["base_lr"] for g in opt.param_groups if "base_lr" in g] == [0.1]
+
+
+def test_large_moments_are_stored_by_their_nonzero_rows_and_restored_exactly():
+    """A table of 2^17 rows, three steps touching 1000 rows: the state dict holds 1000 rows of
+    each moment, not 2^17, and loads back to the same moments bit for bit."""
+    g = torch.Generator().manual_seed(2)
+    table = torch.nn.Parameter(torch.randn(1 << 17, 3, generator=g))
+    rows = torch.randperm(1 << 17, generator=g)[:1000]
+
+    def optimiser():
+        return FieldOptimizer([{"params": [table], "lr": 0.1, "base_lr": 0.1}], [])
+
+    opt = optimiser()
+    for _ in range(3):
+        (rows_of(table, rows) * torch.randn(1000, 3, generator=g)).sum().backward()
+        opt.gradients()
+        opt.step()
+    state = opt.state_dict()["tables"]["state"][0]
+    assert state["exp_avg"]["values"].shape == (1000, 3) and torch.equal(state["exp_avg"]["rows"], rows.sort().values)
+    again = optimiser()
+    again.load_state_dict(opt.state_dict())
+    for key in ("exp_avg", "exp_avg_sq"):
+        assert torch.equal(again.tables.state[table][key], opt.tables.state[table][key]), key
+    assert float(again.tables.state[table]["step"]) == 3
