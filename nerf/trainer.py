@@ -628,9 +628,11 @@ def train(
             scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
-            cheapest = min(spent("evaluation", started), cheapest)  # the first also compiles the render loops
-            if cfg.eval_overhead > 0:
-                eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
+            wall = spent("evaluation", started)
+            if overhead["evaluations"] > 1:  # the first also compiles the render loops (~10 s on `360`)
+                cheapest = min(wall, cheapest)  # not one slowed by other work
+                if cfg.eval_overhead > 0:
+                    eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
         return heldout
 
     started = time.perf_counter()
