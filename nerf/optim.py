@@ -75,22 +75,23 @@ class RowSparseAdam(torch.optim.Optimizer):
             for p in group["params"]:
                 p.row_grad = RowGrad(p)
         self.pending = None
-        # Compile the update now (once per process), not within the first timed step, and
-        # without grad mode as `step` runs it (grad mode is one of the compiled graph's guards).
-        tiny = torch.zeros(2, 1, device=self.param_groups[0]["params"][0].device)
+        # Compile the update now (once per process), not within the first timed step: without
+        # grad mode, as `step` runs it, and with sizes that are neither 0 or 1 (specialised) nor
+        # equal to each other (duck sizing), or a real table's update would compile again.
+        tiny = torch.zeros(7, 5, device=self.param_groups[0]["params"][0].device)
         with torch.no_grad():
             lazy_adam(
                 tiny,
                 tiny.clone(),
                 tiny.clone(),
-                tiny[:1],
-                torch.zeros(1, dtype=torch.long, device=tiny.device),
+                tiny[:3].clone(),
+                torch.arange(3, device=tiny.device),
                 0.0,
                 0.9,
                 0.99,
-                1.0,
-                1.0,
-                1.0,
+                1e-15,
+                0.1,
+                0.01,
             )
 
     def gradients(self) -> list[torch.Tensor]:
