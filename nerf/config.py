@@ -73,8 +73,7 @@ class TrainConfig:
     # at most this share of training (a 12 MP model's 640 MB took ~6 s each: 20 % of a run
     # checkpointing every 30 s); 0: no such limit
     checkpoint_overhead: float = 0.05
-    # Held-out evaluations likewise, from the second on (the first also compiles the render
-    # loops): at least the cheapest one's wall time / this apart in training seconds (the `360`
-    # preset's 3 views took ~3.5 s each: 12 % of a run scoring every 30 s); the final one always
-    # runs; 0: no such limit
+    # Held-out evaluations likewise: at least the cheapest one's wall time / this apart in
+    # training seconds (the `360` preset's 3 views took ~3.5 s each compiled: 12 % of a run
+    # scoring every 30 s); the final one always runs; 0: no such limit
     eval_overhead: float = 0.05

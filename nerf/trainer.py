@@ -591,8 +591,8 @@ def train(
         return wall
 
     def checkpoint(final: bool):
-        """Save the run; the final checkpoint leaves out Adam's moments (two thirds of a dense
-        model's bytes), which only a resumed run needs."""
+        """Save the run; the final checkpoint leaves out Adam's moments, which only a resumed
+        run needs."""
         nonlocal ckpt_interval
         if rank > 0:
             return
@@ -625,14 +625,16 @@ def train(
         if evaluate is not None and rank == 0:
             started = time.perf_counter()
             model.eval()
-            scores = evaluate(model)
+            # Eagerly: compiling the render loops took 10-25 s in the first evaluation on the
+            # `360` preset, where eager scoring costs ~3.5 s more than compiled, and
+            # `eval_overhead` allows a run only a few (7 in 600 s on a 12 MP capture).
+            with torch.compiler.set_stance("force_eager"):
+                scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
-            wall = spent("evaluation", started)
-            if overhead["evaluations"] > 1:  # the first also compiles the render loops (~10 s on `360`)
-                cheapest = min(wall, cheapest)  # not one slowed by other work
-                if cfg.eval_overhead > 0:
-                    eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
+            cheapest = min(spent("evaluation", started), cheapest)  # not one slowed by other work
+            if cfg.eval_overhead > 0:
+                eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
         return heldout
 
     started = time.perf_counter()

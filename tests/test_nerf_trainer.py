@@ -185,8 +185,7 @@ def test_the_final_checkpoint_leaves_out_adams_moments_and_resumes_to_the_end(sm
 
 def test_slow_evaluations_are_spaced_to_their_share_of_training(small_scene, tmp_path):
     """Evaluations taking 50 ms each, with `eval_overhead` 0.5 and `eval_every_s` ~0, come at
-    most once per 0.1 training seconds after the second (the first also compiles, so it sets no
-    spacing) and at the end, each counted in the overhead figures."""
+    most once per 0.1 training seconds (and at the end), each counted in the overhead figures."""
     at = []
 
     def slow_evaluate(model):
@@ -199,8 +198,8 @@ def test_slow_evaluations_are_spaced_to_their_share_of_training(small_scene, tmp
 
     cfg = replace(SMALL, steps=60, eval_every_s=1e-9, eval_overhead=0.5)
     result = train(small_scene.data, small_scene.space, cfg, tmp_path, evaluate=slow_evaluate, progress=log)
-    gaps = [b - a for a, b in zip(at[1:-2], at[2:-1])]  # the last one is the end's
-    assert 3 <= len(at) < result.step / 2 and at[-1] == pytest.approx(result.wall_s, abs=1e-3)
+    gaps = [b - a for a, b in zip(at[:-2], at[1:-1])]  # the last one is the end's
+    assert 2 <= len(at) < result.step / 2 and at[-1] == pytest.approx(result.wall_s, abs=1e-3)
     assert all(gap >= 0.1 for gap in gaps)
     assert result.overhead["evaluations"] == len(at) and result.overhead["evaluation_s"] >= 0.05 * len(at)
 
