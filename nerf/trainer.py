@@ -627,7 +627,7 @@ def train(
             model.eval()
             # Eagerly: compiling the render loops took 10-25 s in the first evaluation on the
             # `360` preset, where eager scoring costs ~3.5 s more than compiled, and
-            # `eval_overhead` allows a run only a few (7 in 600 s on a 12 MP capture).
+            # `eval_overhead` allows a run only a few (4 in 600 s on a 12 MP capture).
             with torch.compiler.set_stance("force_eager"):
                 scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}

@@ -128,9 +128,17 @@ class TrainOptions(Options):
         choices=("pipeline", "jpeg"),
     )
     batch_rays: int = option(TrainConfig.batch_rays, "Rays per training step.", min=1)
-    eval_every_s: float = interval(TrainConfig.eval_every_s, "held-out evaluations", "--eval-every")
+    eval_every_s: float = interval(
+        TrainConfig.eval_every_s,
+        f"held-out evaluations (or more: they may take {TrainConfig.eval_overhead:.0%} of the run, "
+        "`--set eval_overhead`)",
+        "--eval-every",
+    )
     checkpoint_every_s: float = interval(
-        TrainConfig.checkpoint_every_s, "checkpoints (an interrupted run resumes from the last)", "--checkpoint-every"
+        TrainConfig.checkpoint_every_s,
+        "checkpoints (an interrupted run resumes from the last; or more: they may take "
+        f"{TrainConfig.checkpoint_overhead:.0%} of the run, `--set checkpoint_overhead`)",
+        "--checkpoint-every",
     )
     holdout_every: int = option(8, "Hold out every N-th view.", min=2)
     holdout: tuple[str, ...] = option((), "Hold out this view (repeatable; overrides --holdout-every).")
