@@ -193,7 +193,7 @@ def pack_rows(t: torch.Tensor):
     """A moment (M, C) as its nonzero rows, {"shape", "rows", "values"}: Adam leaves a row that
     no step has touched at exactly 0, so the zero rows are restored exactly (`unpack_rows`). A
     run sees a fraction of a large grid (15 % of the `360` preset's 256³ colour rows by step
-    250), so this is most of a checkpoint's bytes."""
+    250), so the untouched rows were most of a checkpoint's bytes."""
     if t.dim() != 2 or t.shape[0] < PACKED_ROWS:
         return t
     rows = (t != 0).any(dim=1).nonzero().squeeze(1)

@@ -525,6 +525,12 @@ def format_row(step, seconds, totals, heldout, lr, skipped, occupied) -> dict:
 WARM_UP_RAYS = 61
 
 
+def spaced(every: float, wall: float, share: float) -> float:
+    """Training seconds until the next evaluation or checkpoint: `every`, or more, so that one
+    costing `wall` seconds takes at most `share` of training (0: no such limit)."""
+    return max(every, wall / share) if share > 0 else every
+
+
 def warm_up(model: RadianceModel, data: TrainData, optimizer, device) -> None:
     """A forward and backward pass on a few rays before the clock starts, so that compiling the
     CPU kernels (`compiled.CpuCompiled`, tens of seconds on a loaded 2-core machine without a
@@ -616,9 +622,7 @@ def train(
                 "reference_shutter": data.reference_shutter,
             },
         )
-        wall = spent("checkpoint", started)
-        if cfg.checkpoint_overhead > 0:
-            ckpt_interval = max(cfg.checkpoint_every_s, wall / cfg.checkpoint_overhead)
+        ckpt_interval = spaced(cfg.checkpoint_every_s, spent("checkpoint", started), cfg.checkpoint_overhead)
 
     def run_evaluation():
         nonlocal heldout, eval_interval, cheapest
@@ -633,8 +637,7 @@ def train(
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
             cheapest = min(spent("evaluation", started), cheapest)  # not one slowed by other work
-            if cfg.eval_overhead > 0:
-                eval_interval = max(cfg.eval_every_s, cheapest / cfg.eval_overhead)
+            eval_interval = spaced(cfg.eval_every_s, cheapest, cfg.eval_overhead)
         return heldout
 
     started = time.perf_counter()
