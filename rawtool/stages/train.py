@@ -76,7 +76,9 @@ class TrainOptions(Options):
     """Options of `rawtool train`: the training run's main settings (defaults from the nerf
     `TrainConfig`: one source) and the data split; `trainer` sets any other TrainConfig field."""
 
-    steps: int = option(TrainConfig.steps, "Training steps (the schedule's length).", min=1)
+    steps: int = option(
+        TrainConfig.steps, "Training steps (the schedule's length; with --time-budget, whichever ends first).", min=1
+    )
     # The command line trains for a time; the backend's default is steps only (the reproducible run).
     time_budget: float = option(150.0, "Seconds of training; the schedule ends with the budget (0: steps only).", min=0)
     device: str = option(TrainConfig.device, "Torch device.", choices=("cpu", "cuda"))
