@@ -184,10 +184,14 @@ def field_size(space, width: int, height: int, snr: float | None = None, longest
 # per sample (the NDC default's 1 % culled the room's far wall at the first updates, before its
 # density formed, and RawNeRF explained it with a layer in front: 470 steps, `rawtool eval`,
 # 20.45 dB at 1 %, 23.01 at 0.1 %, 23.08 at 0.01 %, 23.12 never culled at 1.35× the step time).
+# Those were fixed-step comparisons. At a fixed time half the samples win, by training more
+# steps: 32 + 16 importance samples against 64 + 32, 180 s, COLMAP poses, `rawtool eval`:
+# 26.64 against 25.39 dB (seed 0) and 27.58 against 26.43 (seed 1), with 1.3-1.7× the steps;
+# dark monstree 14.78 against 14.48.
 SAMPLING_360 = {
-    "samples_per_ray": 64,
+    "samples_per_ray": 32,
     "occupancy_resolution": (128, 128, 128),
-    "importance_samples": 32,
+    "importance_samples": 16,
     "occupancy_alpha": 1e-3,
 }
 

@@ -6,6 +6,8 @@ from rawtool.stages.bounds import BoundsOptions
 
 
 def test_train_reasons():
+    from nerf.trainer import SAMPLING_360
+
     assert train.exposure_reason("raw", False) == "one shutter speed: no exposure scaling"
     assert "per-shutter gains" in train.exposure_reason("raw", True)
     assert train.exposure_reason("ldr", True).startswith("LDR baseline")
@@ -22,7 +24,7 @@ def test_train_reasons():
         3.2, 12, {}, tv=0.1, layout="360"
     )
     assert train.sampling_reason("forward", {}).startswith("NDC")
-    assert "32 more drawn" in train.sampling_reason("360", {})
+    assert f"{SAMPLING_360['importance_samples']} more drawn" in train.sampling_reason("360", {})
     assert train.sampling_reason("360", {"importance_samples": 0}).endswith("importance_samples set by --set")
     assert train.regulariser_reason(TrainConfig(mode="ldr"), train.TrainOptions()).startswith(
         "weight_variance, weight 0.01, the default for ldr mode's sRGB L2"

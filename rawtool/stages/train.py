@@ -322,7 +322,8 @@ def sampling_reason(layout: str, settings: dict) -> str:
     return (
         f"360°: {s['samples_per_ray']} samples uniform in the contracted distance between the scene's bounds, "
         f"culled by a {s['occupancy_resolution'][0]}³ occupancy grid, then {s['importance_samples']} more drawn "
-        f"from their weights (on the 360 preset +1.8 dB at 1000 steps); cells culled below "
+        f"from their weights (on the 360 preset +1.8 dB at 1000 steps; half of 64 + 32, +1.2 dB after 180 s "
+        "by training more steps); cells culled below "
         f"{100 * s['occupancy_alpha']:g} % opacity per sample, not NDC's 1 % (which culled the far wall of the "
         "360 preset before it formed: +2.6 dB at 470 steps)"
         + (f"; {', '.join(set_here)} set by --set" if set_here else "")
