@@ -104,7 +104,10 @@ class SynthOptions(Options):
     """Options of `rawtool synth`: a preset, and overrides of its parameters (None: the preset's)."""
 
     preset: str = option(
-        "demo", "demo (small, clean), dark (dark, noisy, two shutter speeds, emitters) or 360.", choices=tuple(PRESETS)
+        "demo",
+        "demo (small, clean), dark (dark, noisy, two shutter speeds, emitters), 360 (a room seen from a ring of "
+        "cameras) or object (objects on black seen from a hemisphere, the supplement's §5.3 scene).",
+        choices=tuple(PRESETS),
     )
     views: int | None = option(
         None, f"Number of views (--from-photos: photos, spread evenly in name order) [default: {_PRESET}; all].", min=1
