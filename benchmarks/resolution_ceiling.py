@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from nerf.trainer import read_checkpoint
 from rawtool.raw.align import aligned_srgb_psnr
 from rawtool.scene import Scene
+from rawtool.stages.train import TrainOptions
 from rawtool.stages.views import ground_truth, load_views, split
 
 
@@ -33,7 +34,7 @@ def resampled(image: np.ndarray, k: float) -> np.ndarray:
 
 def colour_pitch(scene: Scene) -> float | None:
     """The trained colour grid's vertex pitch in reference-view pixels (NDC scenes), else None."""
-    path = scene.root / "train" / "checkpoint.pt"
+    path = scene.artifact("train", "checkpoint")
     if not path.is_file():
         return None
     state = read_checkpoint(path)
@@ -51,8 +52,9 @@ def main():
     pitches = [float(k) for k in args.pitches.split(",")]
     print(f"{'scene':<16} {'view':<10} " + " ".join(f"k={k:<5g}" for k in pitches))
     for root in args.scenes:
-        scene, views = Scene(root), load_views(Scene(root))
-        _, test = split(views.names, 8, [])
+        scene = Scene(root)
+        views = load_views(scene)
+        _, test = split(views.names, TrainOptions().holdout_every, [])  # `rawtool train`'s held-out views
         rows = []
         for i in test:
             truth = ground_truth(scene, views.names[i])
