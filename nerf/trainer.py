@@ -196,10 +196,19 @@ SAMPLING_360 = {
 }
 
 
-def sampling_for(space) -> dict:
-    """TrainConfig fields of the space's sampling: SAMPLING_360 for a contracted space, else
-    none (the defaults, tuned in NDC)."""
-    return {} if space.to_dict()["kind"] == "ndc" else dict(SAMPLING_360)
+# Adam's rate on the grids in the contracted 360° space; NDC keeps TrainConfig's 0.1 (there 0.2
+# biased the dark preset's learned exposure gains by up to 4 %). 180 s, COLMAP poses, `rawtool
+# eval`: the `360` preset 27.68 dB against 26.76 and 27.18 (two runs at 0.1, seed 0) and 27.90
+# against 27.71 (seed 1); dark monstree 15.03 against 14.96; the `object` preset at a fixed 300
+# steps 25.40 against 24.00 dB in 0.74× the time. The density settles sooner, so the occupancy
+# grid culls more (34 samples per ray against 35-39 at the end) and more steps fit.
+LR_360 = {"lr_grid": 0.2, "lr_density": 0.2}
+
+
+def space_settings(space) -> dict:
+    """TrainConfig fields that a contracted 360° space changes (SAMPLING_360's sampling and
+    LR_360's rates); none in NDC (the defaults, tuned there)."""
+    return {} if space.to_dict()["kind"] == "ndc" else {**SAMPLING_360, **LR_360}
 
 
 def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.0) -> TrainConfig:

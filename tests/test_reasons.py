@@ -26,6 +26,9 @@ def test_train_reasons():
     assert train.sampling_reason("forward", {}).startswith("NDC")
     assert f"{SAMPLING_360['importance_samples']} more drawn" in train.sampling_reason("360", {})
     assert train.sampling_reason("360", {"importance_samples": 0}).endswith("importance_samples set by --set")
+    assert train.learning_rate_reason("forward", {}).startswith("NDC: Adam at 0.1")
+    assert "Adam at 0.2 on the grids" in train.learning_rate_reason("360", {})
+    assert train.learning_rate_reason("360", {"lr_grid": 0.1}).endswith("lr_grid set by --set")
     assert train.regulariser_reason(TrainConfig(mode="ldr"), train.TrainOptions()).startswith(
         "weight_variance, weight 0.01, the default for ldr mode's sRGB L2"
     )
@@ -111,12 +114,13 @@ def test_train_config_of_a_360_space():
     import torch
 
     from nerf.rays import ContractedSpace
-    from nerf.trainer import SAMPLING_360
+    from nerf.trainer import LR_360, SAMPLING_360
 
     space = ContractedSpace(torch.zeros(3), 1.0, 0.05)
     cfg = train.TrainOptions().train_config(space, 240, 180, 20.0)
     assert cfg.resolution == (256, 256, 256) and cfg.tv_weight == 0.0
     assert {k: getattr(cfg, k) for k in SAMPLING_360} == SAMPLING_360
+    assert {k: getattr(cfg, k) for k in LR_360} == LR_360 and LR_360["lr_grid"] != TrainConfig().lr_grid
     assert train.TrainOptions().train_config(space, 240, 180, 3.0).tv_weight > 0  # noisy: TV, as in NDC
     mine = train.TrainOptions(trainer={"importance_samples": 0}).train_config(space, 240, 180, 20.0)
     assert mine.importance_samples == 0 and mine.samples_per_ray == SAMPLING_360["samples_per_ray"]

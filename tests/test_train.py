@@ -38,6 +38,7 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     f, d = m["figures"], m["decisions"]
     assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
     assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False
+    assert d["learning_rate"]["value"] == {"lr_grid": 0.1, "lr_density": 0.1}  # NDC: TrainConfig's rates
     assert d["holdout"]["value"] == ["view_000", "view_008"] and d["heldout_reference"]["value"].startswith("clean")
     assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] == 250
     assert f["heldout_psnr"] > 19.5

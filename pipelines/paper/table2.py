@@ -172,7 +172,7 @@ def train_one(
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)
     cfg = trainer.sized(cfg, *trainer.field_size(space, cams.width, cams.height, snr))
-    cfg = replace(cfg, **trainer.sampling_for(space))
+    cfg = replace(cfg, **trainer.space_settings(space))
 
     def display(model, i):
         pred = render_view(model, cams, i)

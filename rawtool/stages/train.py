@@ -196,7 +196,7 @@ class TrainOptions(Options):
         if self.loss == "nll" and self.mode == "raw":
             cfg = replace(cfg, noise=tuple(float(v) for v in noise))
         sized = trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
-        return replace(sized, **{**trainer.sampling_for(space), **self.trainer})
+        return replace(sized, **{**trainer.space_settings(space), **self.trainer})
 
 
 @dataclass
@@ -328,6 +328,22 @@ def sampling_reason(layout: str, settings: dict) -> str:
         "360 preset before it formed: +2.6 dB at 470 steps)"
         + (f"; {', '.join(set_here)} set by --set" if set_here else "")
     )
+
+
+def learning_rate_reason(layout: str, settings: dict) -> str:
+    """The `learning_rate` decision's why; the 360° rates are `trainer.LR_360`'s."""
+    from nerf.trainer import LR_360
+
+    set_here = sorted(k for k in LR_360 if k in settings)
+    ndc = f"{TrainConfig.lr_grid:g}"
+    if layout == "forward":
+        why = f"NDC: Adam at {ndc} on the grids (0.2 biased the dark preset's exposure gains by up to 4 %)"
+    else:
+        why = (
+            f"360°: Adam at {LR_360['lr_grid']:g} on the grids, not NDC's {ndc} (on the 360 preset +0.2 to +0.9 dB "
+            "after 180 s: the density settles sooner and more cells are culled, so more steps fit)"
+        )
+    return why + (f"; {', '.join(set_here)} set by --set" if set_here else "")
 
 
 def downscale_reason(factor: int, width: int, height: int) -> str:
@@ -634,6 +650,11 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
             "sampling",
             {k: getattr(cfg, k) for k in trainer.SAMPLING_360},
             sampling_reason(p.layout, opts.trainer),
+        )
+        wr.decide(
+            "learning_rate",
+            {"lr_grid": cfg.lr_grid, "lr_density": cfg.lr_density},
+            learning_rate_reason(p.layout, opts.trainer),
         )
         weight = trainer.regulariser_weight(cfg, 1.0)
         wr.decide("regulariser", {"kind": cfg.regulariser, "weight": weight}, regulariser_reason(cfg, opts))
