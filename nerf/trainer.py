@@ -198,11 +198,12 @@ SAMPLING_360 = {
 
 # Adam's rate on the grids in the contracted 360° space; NDC keeps TrainConfig's 0.1 (there 0.2
 # biased the dark preset's learned exposure gains by up to 4 %). 180 s, COLMAP poses, `rawtool
-# eval`: the `360` preset 27.68 dB against 26.76 and 27.18 (two runs at 0.1, seed 0) and 27.90
-# against 27.71 (seed 1); dark monstree 15.03 against 14.96; the `object` preset at a fixed 300
-# steps 25.40 against 24.00 dB in 0.74× the time. The density settles sooner, so the occupancy
-# grid culls more (34 samples per ray against 35-39 at the end) and more steps fit.
-LR_360 = {"lr_grid": 0.2, "lr_density": 0.2}
+# eval`, rates 0.1 / 0.2 / 0.3: the `360` preset 26.76 and 27.18 (two runs) / 27.68 / 28.09 dB
+# (seed 0) and 27.71 / 27.90 / 28.14 (seed 1); dark monstree 14.96 / 15.03 / 15.03; the `object`
+# preset at a fixed 300 steps 24.00 / 25.40 / 25.62 dB in 48.4 / 35.8 / 27.2 s. The density
+# settles sooner, so the occupancy grid culls more (32 samples per ray against 35-39 at the
+# end) and more steps fit.
+LR_360 = {"lr_grid": 0.3, "lr_density": 0.3}
 
 
 def space_settings(space) -> dict:

@@ -6,7 +6,7 @@ from rawtool.stages.bounds import BoundsOptions
 
 
 def test_train_reasons():
-    from nerf.trainer import SAMPLING_360
+    from nerf.trainer import LR_360, SAMPLING_360
 
     assert train.exposure_reason("raw", False) == "one shutter speed: no exposure scaling"
     assert "per-shutter gains" in train.exposure_reason("raw", True)
@@ -27,7 +27,7 @@ def test_train_reasons():
     assert f"{SAMPLING_360['importance_samples']} more drawn" in train.sampling_reason("360", {})
     assert train.sampling_reason("360", {"importance_samples": 0}).endswith("importance_samples set by --set")
     assert train.learning_rate_reason("forward", {}).startswith("NDC: Adam at 0.1")
-    assert "Adam at 0.2 on the grids" in train.learning_rate_reason("360", {})
+    assert f"Adam at {LR_360['lr_grid']:g} on the grids" in train.learning_rate_reason("360", {})
     assert train.learning_rate_reason("360", {"lr_grid": 0.1}).endswith("lr_grid set by --set")
     assert train.regulariser_reason(TrainConfig(mode="ldr"), train.TrainOptions()).startswith(
         "weight_variance, weight 0.01, the default for ldr mode's sRGB L2"

@@ -340,7 +340,7 @@ def learning_rate_reason(layout: str, settings: dict) -> str:
         why = f"NDC: Adam at {ndc} on the grids (0.2 biased the dark preset's exposure gains by up to 4 %)"
     else:
         why = (
-            f"360°: Adam at {LR_360['lr_grid']:g} on the grids, not NDC's {ndc} (on the 360 preset +0.2 to +0.9 dB "
+            f"360°: Adam at {LR_360['lr_grid']:g} on the grids, not NDC's {ndc} (on the 360 preset +0.4 to +1.3 dB "
             "after 180 s: the density settles sooner and more cells are culled, so more steps fit)"
         )
     return why + (f"; {', '.join(set_here)} set by --set" if set_here else "")
