@@ -312,21 +312,25 @@ def field_reason(
     return f"SNR {snr:.1f}{source}: colour {cap}"
 
 
+def set_by_hand(keys, settings: dict) -> str:
+    """The suffix naming which of a decision's `keys` `--set` overrode ("" when none)."""
+    set_here = sorted(k for k in keys if k in settings)
+    return f"; {', '.join(set_here)} set by --set" if set_here else ""
+
+
 def sampling_reason(layout: str, settings: dict) -> str:
     """The `sampling` decision's why; the 360° figures are `trainer.SAMPLING_360`'s."""
     from nerf.trainer import SAMPLING_360 as s
 
     if layout == "forward":
         return "NDC: samples uniform in disparity, culled by the occupancy grid"
-    set_here = sorted(k for k in s if k in settings)
     return (
         f"360°: {s['samples_per_ray']} samples uniform in the contracted distance between the scene's bounds, "
         f"culled by a {s['occupancy_resolution'][0]}³ occupancy grid, then {s['importance_samples']} more drawn "
         f"from their weights (on the 360 preset +1.8 dB at 1000 steps; half of 64 + 32, +1.2 dB after 180 s "
         "by training more steps); cells culled below "
         f"{100 * s['occupancy_alpha']:g} % opacity per sample, not NDC's 1 % (which culled the far wall of the "
-        "360 preset before it formed: +2.6 dB at 470 steps)"
-        + (f"; {', '.join(set_here)} set by --set" if set_here else "")
+        "360 preset before it formed: +2.6 dB at 470 steps)" + set_by_hand(s, settings)
     )
 
 
@@ -334,7 +338,6 @@ def learning_rate_reason(layout: str, settings: dict) -> str:
     """The `learning_rate` decision's why; the 360° rates are `trainer.LR_360`'s."""
     from nerf.trainer import LR_360
 
-    set_here = sorted(k for k in LR_360 if k in settings)
     ndc = f"{TrainConfig.lr_grid:g}"
     if layout == "forward":
         why = f"NDC: Adam at {ndc} on the grids (0.2 biased the dark preset's exposure gains by up to 4 %)"
@@ -343,7 +346,7 @@ def learning_rate_reason(layout: str, settings: dict) -> str:
             f"360°: Adam at {LR_360['lr_grid']:g} on the grids, not NDC's {ndc} (on the 360 preset +0.4 to +1.3 dB "
             "after 180 s: the density settles sooner and more cells are culled, so more steps fit)"
         )
-    return why + (f"; {', '.join(set_here)} set by --set" if set_here else "")
+    return why + set_by_hand(LR_360, settings)
 
 
 def downscale_reason(factor: int, width: int, height: int) -> str:
@@ -653,7 +656,7 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         )
         wr.decide(
             "learning_rate",
-            {"lr_grid": cfg.lr_grid, "lr_density": cfg.lr_density},
+            {k: getattr(cfg, k) for k in trainer.LR_360},
             learning_rate_reason(p.layout, opts.trainer),
         )
         weight = trainer.regulariser_weight(cfg, 1.0)
