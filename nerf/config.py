@@ -37,6 +37,9 @@ class TrainConfig:
     mode: str = "raw"  # "raw": reweighted L2 on raw data, exp colour; "ldr": plain L2 on sRGB, sigmoid colour
     loss: str = "reweighted_l2"  # raw mode's rendering loss, one of RGB_LOSSES (ldr: always plain L2)
     noise: tuple = ()  # (shot, read) of the data, normalised raw units: the "nll" loss's noise model
+    # Several shutter speeds and a noise model: weight each frame's values by their precision
+    # (`losses.exposure_weight`) in every raw loss but nll, which weighs by the noise model itself.
+    exposure_weighting: bool = True
     epsilon: float = EPSILON
     power: float = POWER
     regulariser: str = "weight_variance"  # or "distortion" or "none"

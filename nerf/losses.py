@@ -105,6 +105,22 @@ def rgb_loss(name: str, epsilon: float = EPSILON, power: float = POWER, noise=No
     return plain[name]
 
 
+def exposure_weight(pred, ratio, shot: float, read: float):
+    """(B, 3) weight of each supervised value by its frame's precision (§4.4's several shutter
+    speeds): the noise variance of the same radiance measured at the longest shutter over that of
+    this frame's value scaled to the longest shutter. With ŷ = r·x (x the radiance at the longest
+    shutter, `ratio` r ≤ 1 per ray) and σ²(ŷ) = shot·ŷ + read, y/r has variance σ²(r·x)/r², so
+    the weight is r²·σ²(x)/σ²(r·x) = r·(shot·ŷ + r·read)/(shot·ŷ + read): 1 at the longest
+    shutter, r for shot-limited and r² for read-limited fast frames. Without it the losses of eq. 3
+    weigh a 1/120 s frame as a 1/30 s one, though scaled to 1/30 s it is 4-16× as noisy.
+    ŷ (detached, clamped at 0) is the exposed prediction, as eq. 18's sg(ŷ); where σ² = 0 (no
+    noise at all) the shot-limited r."""
+    y = pred.detach().clamp_min(0)
+    r = ratio[:, None].to(y.dtype)
+    var = shot * y + read
+    return r * torch.where(var > 0, (shot * y + r * read) / var.clamp_min(1e-30), 1.0)
+
+
 def bayer_one_hot(pattern, row, col):
     """(B, 3) one-hot of the channel each pixel measured (§6.2), any 2×2 pattern."""
     pattern = torch.as_tensor(pattern, device=row.device).long()

@@ -303,6 +303,14 @@ def make_optimizer(cfg: TrainConfig, model: RadianceModel, row_sparse: bool = Tr
     return FieldOptimizer(sparse, dense)
 
 
+def exposure_weighting(cfg: TrainConfig) -> bool:
+    """Whether a raw run's values are weighted by their frame's precision
+    (`losses.exposure_weight`): asked for, with a noise model and a loss other than nll (which
+    weighs by the noise model itself). It acts only on rays with an exposure ratio (several
+    shutter speeds)."""
+    return cfg.exposure_weighting and cfg.mode == "raw" and len(cfg.noise) == 2 and cfg.loss != "nll"
+
+
 def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, int] = (0, 1)):
     """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure; with
     `shard` (rank, world), that rank's n / world of them (every rank draws the same n)."""
@@ -599,6 +607,7 @@ def train(
         log = MetricsLog(out_dir / METRICS, [])
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
+    weighting = exposure_weighting(cfg)
     last_eval = last_ckpt = seconds
     ckpt_interval, eval_interval, cheapest = cfg.checkpoint_every_s, cfg.eval_every_s, math.inf
     overhead = {"warm_up_s": 0.0, "evaluation_s": 0.0, "evaluations": 0, "checkpoint_s": 0.0, "checkpoints": 0}
@@ -676,7 +685,10 @@ def train(
             if world > 1:
                 jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
             out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
-            loss = rgb_loss(out.rgb, target, mask)
+            weights = mask
+            if weighting and ratio is not None:
+                weights = mask * losses.exposure_weight(out.rgb, ratio, *cfg.noise)
+            loss = rgb_loss(out.rgb, target, weights)
             if regulariser is not None and regulariser_weight(cfg, p) > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
             loss = loss + grid_penalty(cfg, model.field, generator)

@@ -28,6 +28,7 @@ from nerf.losses import (
     bayer_one_hot,
     border_mask,
     distortion,
+    exposure_weight,
     l2,
     masked_mean,
     noise_nll,
@@ -247,3 +248,38 @@ def test_nll_needs_a_noise_model_and_names_are_checked():
         rgb_loss("nll")
     with pytest.raises(ValueError, match="unknown loss"):
         rgb_loss("huber")
+
+
+def test_exposure_weight_is_the_precision_ratio():
+    # r²·σ²(x)/σ²(r·x) with x = ŷ/r, σ²(z) = shot·z + read, against the closed form used.
+    rng = np.random.default_rng(5)
+    pred, ratio = rng.uniform(0, 0.5, (64, 3)), rng.choice([1.0, 0.5, 0.25, 1 / 16], 64)
+    shot, read = 2e-3, 4e-5
+    x = pred / ratio[:, None]
+    want = ratio[:, None] ** 2 * (shot * x + read) / (shot * pred + read)
+    got = exposure_weight(_t(pred), _t(ratio), shot, read)
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-5)
+    assert torch.all(got[ratio == 1.0] == 1.0)
+    # Shot-limited frames weigh r, read-limited ones r².
+    np.testing.assert_allclose(exposure_weight(_t(pred), _t(ratio), shot, 0.0).numpy()[:, 0], ratio, rtol=1e-5)
+    np.testing.assert_allclose(exposure_weight(_t(pred), _t(ratio), 0.0, read).numpy()[:, 0], ratio**2, rtol=1e-5)
+    # Finite at the extremes: no noise at all, negative and huge predictions, a tiny ratio.
+    extreme = exposure_weight(torch.tensor([[0.0, -1.0, 1e6]]), torch.tensor([1e-6]), 0.0, 0.0)
+    assert bool(torch.isfinite(extreme).all()) and bool((extreme >= 0).all())
+
+
+def test_exposure_weighted_estimate_reaches_the_inverse_variance_bound():
+    # Frames at the longest shutter (r = 1) and at 1/4 of it (1/30 and 1/120 s), mostly read noise:
+    # the minimiser of Σ c_i ((r_i·x̂ - y_i) / (r_i·x))² is Σ c_i (y_i / r_i) / Σ c_i; its variance
+    # must reach the inverse-variance bound 1/Σ(1/var_i), where weighting every frame alike is ~4× worse.
+    rng = np.random.default_rng(6)
+    x, shot, read, trials = 0.05, 1e-3, 4e-4, 20000
+    ratio = np.array([1.0] * 4 + [0.25] * 4)
+    var_ref = (shot * ratio * x + read) / ratio**2  # variance of y/r
+    y_ref = x + rng.standard_normal((trials, len(ratio))) * np.sqrt(var_ref)
+    c = exposure_weight(torch.full((len(ratio), 3), 0.0) + _t(ratio * x)[:, None], _t(ratio), shot, read)[:, 0]
+    c = c.double().numpy()
+    weighted = (y_ref * c).sum(1) / c.sum()
+    bound = 1 / (1 / var_ref).sum()
+    assert weighted.var() == pytest.approx(bound, rel=0.05)
+    assert y_ref.mean(1).var() > 3.5 * bound

@@ -295,6 +295,16 @@ def test_exposure_correction_recovers_a_miscalibration(tmp_path):
     torch.testing.assert_close(gains[fast], torch.tensor([0.89, 0.93, 0.75]), rtol=0.02, atol=0)
 
 
+def test_exposure_weighting_needs_a_noise_model_and_a_loss_without_one():
+    noisy = TrainConfig(noise=(1e-3, 1e-5))
+    assert trainer_module.exposure_weighting(noisy)
+    assert trainer_module.exposure_weighting(replace(noisy, loss="reweighted_l1"))
+    assert not trainer_module.exposure_weighting(TrainConfig())  # no noise model
+    assert not trainer_module.exposure_weighting(replace(noisy, loss="nll"))  # weighs by it already
+    assert not trainer_module.exposure_weighting(replace(noisy, mode="ldr"))
+    assert not trainer_module.exposure_weighting(replace(noisy, exposure_weighting=False))
+
+
 def test_train_data_reference_shutter():
     data = TrainData(
         cameras=None,

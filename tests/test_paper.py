@@ -47,6 +47,10 @@ def test_scene_index_rows_come_from_the_manifests(trained, tmp_path, monkeypatch
     assert row["registered"] == "5" and row["near–far"] == f"{near:.2f}–{far:.2f}"
     assert row["steps"] == "5" and float(row["held-out PSNR (dB)"]) == pytest.approx(tm["figures"]["heldout_psnr"])
     assert tm["config"]["train_config"]["noise"]  # --loss nll took ingest's (shot, read)
+    assert tm["decisions"]["exposure_weighting"] == {
+        "value": False,
+        "why": "the nll loss weighs each value by the noise model itself",
+    }
     out = capsys.readouterr().out
     assert "| tiny |" in out and "candle" in out  # ours, and the paper's table beside it
     assert (tmp_path / "scene_index.md").read_text().startswith("| scene |")

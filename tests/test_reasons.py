@@ -11,6 +11,14 @@ def test_train_reasons():
     assert train.exposure_reason("raw", False) == "one shutter speed: no exposure scaling"
     assert "per-shutter gains" in train.exposure_reason("raw", True)
     assert train.exposure_reason("ldr", True).startswith("LDR baseline")
+    noisy = TrainConfig(noise=(1e-3, 1e-5))
+    assert train.exposure_weighting_reason(noisy, False).startswith("one exposure")
+    assert "0.0625 read-limited to 0.25 shot-limited" in train.exposure_weighting_reason(noisy, True, 0.25)
+    assert "nll loss" in train.exposure_weighting_reason(TrainConfig(loss="nll", noise=(1e-3, 1e-5)), True)
+    assert train.exposure_weighting_reason(TrainConfig(), True).startswith("no noise model")
+    assert "--set exposure_weighting=False" in train.exposure_weighting_reason(
+        TrainConfig(noise=(1e-3, 1e-5), exposure_weighting=False), True
+    )
     assert "CFA channel" in train.bayer_mask_reason("raw", False) and "linear DNG" in train.bayer_mask_reason(
         "raw", True
     )

@@ -148,3 +148,17 @@ def test_train_downscale_bins_the_training_frames(tmp_path):
     )
     assert 1.8 < half.snr / full.snr < 2.2, (full.snr, half.snr)
     assert half.eval_size == full.eval_size == (64, 48)
+
+
+def test_frames_of_several_shutter_speeds_are_weighted_by_their_precision(tmp_path):
+    """Two shutter speeds and ingest's noise model (the DNG NoiseProfile): the run takes the
+    noise model and records the `exposure_weighting` decision with the fastest frames' weight
+    range (exposure ratio r = 30/250 = 0.12: r² read-limited to r shot-limited)."""
+    scene = make_scene(tmp_path / "s", views=5, width=64, height=48, true_poses=True, shutters=[1 / 30, 1 / 250])
+    ingest.run(scene, progress=False)
+    poses.run(scene, progress=False)
+    bounds.run(scene)
+    m = train.run(scene, train.TrainOptions(steps=5, time_budget=0, holdout_every=4), progress=False)
+    d = m["decisions"]["exposure_weighting"]
+    assert d["value"] is True and "0.0144 read-limited to 0.12 shot-limited" in d["why"], d
+    assert len(m["config"]["train_config"]["noise"]) == 2 and m["decisions"]["exposure_scaling"]["value"] is True

@@ -10,7 +10,9 @@ the fastest. Eq. 28 per Bayer position (R, G1, G2, B) from the DNGs' pixels, at 
 black level 528 and at 528 ± 2, ± 4 (Fig. 3's "surrounding values"): plot and table.
 Part 2 (training): the dark preset at three shutters (1/30, 1/60, 1/120 s; the two fast
 ones carry the planted (0.89, 0.93, 0.75), as `synth` plants it), true poses, RawNeRF trained
-at ε = 1e-3 and 1e-2; its learned per-channel gains against the planted ones, per shutter.
+at ε = 1e-3 and 1e-2 with each frame weighted by its precision (the default), and at ε = 1e-3
+with every frame weighted alike (`--set exposure_weighting=False`); its learned per-channel gains
+against the planted ones, per shutter.
 """
 
 import argparse
@@ -29,7 +31,8 @@ SWEEP = (1 / 30, 1 / 60, 1 / 125, 1 / 250, 1 / 500, 1 / 1000, 1 / 2000)
 FRAMES = 3
 OFFSETS = (-4, -2, 0, 2, 4)
 TRAIN_SHUTTERS = ("1/30", "1/60", "1/120")
-EPSILONS = (1e-3, 1e-2)
+# (ε, frames weighted by their precision), and each run's column label.
+RUNS = {(1e-3, True): "ε=0.001", (1e-2, True): "ε=0.01", (1e-3, False): "ε=0.001 unweighted"}
 
 
 def planted_gain(t: float, times=SWEEP) -> np.ndarray:
@@ -131,7 +134,7 @@ def learned_gains(scene: Path) -> tuple[list, np.ndarray]:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true", help="paper scale: 12 MP sweep, the dark preset's full size")
-    ap.add_argument("--steps", type=int, default=None, help="training steps per ε [800; --full 20000]")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per run [800; --full 20000]")
     ap.add_argument("--sweep-only", action="store_true", help="part 1 only (the eq. 28 sweep, seconds; no training)")
     args = ap.parse_args(argv)
     out = results_dir("miscalibration")
@@ -174,29 +177,29 @@ def main(argv: list[str]) -> int:
         for stage in ("ingest", "poses", "bounds"):
             rawtool(stage, str(scene))
     learned = {}
-    for eps in EPSILONS:
-        rawtool("train", str(scene), "--steps", str(steps), "--time-budget", "0", "--epsilon", str(eps))
-        speeds, gains = learned_gains(scene)
-        learned[eps] = gains
+    for eps, weighted in RUNS:
+        weighting = ["--set", f"exposure_weighting={weighted}"]
+        rawtool("train", str(scene), "--steps", str(steps), "--time-budget", "0", "--epsilon", str(eps), *weighting)
+        speeds, learned[eps, weighted] = learned_gains(scene)
     rows = []
     t_ref = max(speeds)
     for s, t in enumerate(speeds):
         planted = np.ones(3) if t == t_ref else PLANTED
         for c, name in enumerate("RGB"):
             row = [f"1/{round(1 / t)}", name, float(planted[c])]
-            for eps in EPSILONS:
-                row += [f"{learned[eps][s, c]:.4f}", f"{100 * (learned[eps][s, c] / planted[c] - 1):+.2f} %"]
+            for run in RUNS:
+                row += [f"{learned[run][s, c]:.4f}", f"{100 * (learned[run][s, c] / planted[c] - 1):+.2f} %"]
             rows.append(row)
     header = ["shutter", "channel", "planted"]
-    for eps in EPSILONS:
-        header += [f"learned ε={eps:g}", f"error ε={eps:g}"]
+    for label in RUNS.values():
+        header += [f"learned {label}", f"error {label}"]
     part2 = write_table(
         out,
         "learned_gains",
         header,
         rows,
         f"Dark preset, {'32 views 240×180' if args.full else '24 views 120×90'}, shutters "
-        f"{', '.join(TRAIN_SHUTTERS)} (the longest is the reference: its gain is fixed at 1), {steps} steps per ε, "
+        f"{', '.join(TRAIN_SHUTTERS)} (the longest is the reference: its gain is fixed at 1), {steps} steps per run, "
         f"true poses. Sweep {sweep_s:.0f} s, total {time.perf_counter() - t0:.0f} s. Measured {machine()}.",
     )
     print(part2)

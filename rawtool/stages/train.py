@@ -113,7 +113,7 @@ class TrainOptions(Options):
     )
     epsilon: float = option(
         EPSILON,
-        "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 suits very dark data.",
+        "ε of the reweighted loss's weight (sg(ŷ) + ε)^-p (eq. 18); 1e-2 helped the dark preset, not darker data.",
         min=0,
         min_open=True,
     )
@@ -186,14 +186,14 @@ class TrainOptions(Options):
 
     def train_config(self, space, width: int, height: int, snr: float | None, noise=None) -> TrainConfig:
         """The trainer's configuration: these options, the field sized for the space, the image
-        and the data's signal-to-noise ratio, the noise model's (shot, read) for the nll loss,
-        then the `trainer` settings."""
+        and the data's signal-to-noise ratio, the noise model's (shot, read) in raw mode (the nll
+        loss, the exposure weighting), then the `trainer` settings."""
         from nerf import trainer
 
         shared = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(TrainOptions)}
         cfg = TrainConfig(**{k: getattr(self, k) for k in shared})
         cfg = replace(cfg, time_budget=self.time_budget or None)
-        if self.loss == "nll" and self.mode == "raw":
+        if noise and self.mode == "raw":
             cfg = replace(cfg, noise=tuple(float(v) for v in noise))
         sized = trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
         return replace(sized, **{**trainer.space_settings(space), **self.trainer})
@@ -254,6 +254,24 @@ def exposure_reason(mode: str, multi_exposure: bool) -> str:
         "several shutter speeds: each view rendered at its exposure ratio, per-shutter gains learned (§4.4)"
         if multi_exposure
         else "one shutter speed: no exposure scaling"
+    )
+
+
+def exposure_weighting_reason(cfg: TrainConfig, multi_exposure: bool, fastest: float = 1.0) -> str:
+    """Why each value is (or is not) weighted by its frame's precision (`losses.exposure_weight`);
+    `fastest` is the smallest exposure ratio."""
+    if not multi_exposure or cfg.mode == "ldr":
+        return "one exposure: every frame weighted alike"
+    if cfg.loss == "nll":
+        return "the nll loss weighs each value by the noise model itself"
+    if not cfg.noise:
+        return "no noise model (no NoiseProfile tag, no estimate from the data): every frame weighted alike"
+    if not cfg.exposure_weighting:
+        return "off (--set exposure_weighting=False): every frame weighted alike"
+    return (
+        "several shutter speeds: each value weighted by its frame's precision, r·(shot·ŷ + r·read)/(shot·ŷ + read) "
+        f"for exposure ratio r (the fastest frames: {fastest * fastest:.3g} read-limited to {fastest:.3g} "
+        "shot-limited; on a dark 360° capture at 1/30 and 1/120 s 17.05 dB against 13.34 unweighted)"
     )
 
 
@@ -629,6 +647,12 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         if p.left_out:
             wr.warn(p.left_out)
         wr.decide("exposure_scaling", data.ratio is not None, exposure_reason(opts.mode, p.multi_exposure))
+        fastest = float(data.ratio.min()) if data.ratio is not None else 1.0
+        wr.decide(
+            "exposure_weighting",
+            data.ratio is not None and trainer.exposure_weighting(cfg),
+            exposure_weighting_reason(cfg, p.multi_exposure, fastest),
+        )
         wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear, opts.demosaic))
         if opts.mode == "ldr":
             wr.decide(
