@@ -89,7 +89,7 @@ table2: setup
 	$(PAPER)/table2.py $(FULL_FLAG) $(TABLE2_ARGS)
 
 ## §4.4 / Fig. 3: eq. 28 per Bayer channel on a DNG shutter sweep with a planted miscalibration,
-## and RawNeRF's learned per-shutter gains against the planted ones at ε = 1e-3 and 1e-2.
+## and RawNeRF's learned per-shutter gains against the planted ones (ε = 1e-3 and 1e-2; unweighted frames).
 miscalibration: setup
 	$(PAPER)/miscalibration.py $(FULL_FLAG)
 
