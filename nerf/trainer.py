@@ -607,7 +607,7 @@ def train(
         log = MetricsLog(out_dir / METRICS, [])
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
-    weighting = exposure_weighting(cfg)
+    weighting = exposure_weighting(cfg) and data.ratio is not None  # fixed for the run: decided once
     last_eval = last_ckpt = seconds
     ckpt_interval, eval_interval, cheapest = cfg.checkpoint_every_s, cfg.eval_every_s, math.inf
     overhead = {"warm_up_s": 0.0, "evaluation_s": 0.0, "evaluations": 0, "checkpoint_s": 0.0, "checkpoints": 0}
@@ -685,9 +685,7 @@ def train(
             if world > 1:
                 jitter.manual_seed(distributed.rank_seed(cfg.seed, step))
             out = model.render_rays(origins, dirs, ratio, shutter, randomized=True, generator=jitter)
-            weights = mask
-            if weighting and ratio is not None:
-                weights = mask * losses.exposure_weight(out.rgb, ratio, *cfg.noise)
+            weights = mask * losses.exposure_weight(out.rgb, ratio, *cfg.noise) if weighting else mask
             loss = rgb_loss(out.rgb, target, weights)
             if regulariser is not None and regulariser_weight(cfg, p) > 0:
                 loss = loss + regulariser_weight(cfg, p) * regulariser(out.w, out.u_start, out.u_end).mean()
