@@ -52,6 +52,9 @@ class TrainConfig:
     lr_grid: float = 0.1
     lr_net: float = 0.01
     lr_final_ratio: float = 0.05
+    # Progress from which the parameters' running mean is kept and is the final model
+    # (`nerf.averaging`; after the last growth); None: the last iterate
+    average_from: float | None = None
     warmup_steps: int = 20
     clip_value: float = 0.1
     clip_norm: float = 0.1

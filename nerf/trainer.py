@@ -1,5 +1,6 @@
 """The training loop: random ray batches, Adam with a log-linear schedule, clipping, a NaN guard,
-coarse-to-fine growth, occupancy updates, atomic checkpoints, resume, and `metrics.csv`.
+coarse-to-fine growth, occupancy updates, the iterates' mean (`average_from`), atomic
+checkpoints, resume, and `metrics.csv`.
 
 Conventions: `TrainData` holds the training images: `targets` are normalised raw Bayer
 mosaics (N, H, W) with their CFA `pattern` (2×2 channel indices, see `losses`), or RGB images
@@ -10,8 +11,9 @@ memory-mapped burst that holds the held-out frames too); `mask` (N, H, W), per c
 per image: `ratio` = t_i / t_max and `shutter` = index of its shutter speed among the
 distinct ones (`exposure`); both None for LDR targets.
 
-Progress p ∈ [0, 1] drives the learning rate, the coarse-to-fine growth and the regulariser's
-annealing: p = max(step / steps, train_seconds / time_budget); occupancy updates go by step.
+Progress p ∈ [0, 1] drives the learning rate, the coarse-to-fine growth, the regulariser's
+annealing and where the averaging starts: p = max(step / steps, train_seconds / time_budget);
+occupancy updates go by step.
 Training seconds exclude held-out evaluation and checkpoint writing, so `wall_s` in `metrics.csv` is training time; a
 step-limited run is bit-reproducible for a seed, a time-limited one is not.
 Files in `out_dir`: `checkpoint.pt`, `checkpoint.prev.pt` while training (the one before, so
@@ -42,6 +44,7 @@ from pathlib import Path
 import torch
 
 from nerf import distributed, losses
+from nerf.averaging import IterateAverage
 from nerf.config import TrainConfig, default_regulariser_weight
 from nerf.exposure import ExposureCorrection
 from nerf.fields import make_field
@@ -143,6 +146,18 @@ def resolution_at(cfg: TrainConfig, p: float) -> tuple:
 LOW_SNR = 12.0
 # The total-variation weight (`losses.grid_tv`, colour and density grids) of noisy data.
 LOW_SNR_TV = 0.1
+# Noisy data ends on the mean of its iterates from this share of the run on (`nerf.averaging`;
+# the grids grow at 1/6). 180 s, `rawtool eval`: dark LLFF fern (SNR 3.0) 20.81 → 20.99 dB
+# (seed 0; from 0.5 20.90, from 0.17 20.96) and 20.71 → 20.95 (seed 1); a dark one-shutter 360°
+# capture 19.45 → 20.11. The bright `360` preset lost (28.01 → 27.47: the mean of its 256³ grid
+# cost 18 % of the steps, and a field still far from its fit is ahead of its mean).
+AVERAGE_FROM = 0.25
+
+
+def average_from(snr: float | None) -> float | None:
+    """The progress from which a run averages its iterates: AVERAGE_FROM for noisy data (SNR
+    below LOW_SNR), else None (the last iterate)."""
+    return AVERAGE_FROM if snr is not None and snr < LOW_SNR else None
 
 
 def field_size(space, width: int, height: int, snr: float | None = None, longest: int = 256):
@@ -223,6 +238,14 @@ def sized(cfg: TrainConfig, resolution, density_ratio=0.5, tv_weight: float = 0.
         tv_weight=tv_weight,
         tv_density_weight=tv_weight,
     )
+
+
+def for_data(cfg: TrainConfig, space, width: int, height: int, snr: float | None) -> TrainConfig:
+    """`cfg` fitted to a scene as `rawtool train` fits it: the field sized for the space, the
+    image and the SNR (`field_size`), the iterates averaged on noisy data (`average_from`), and
+    the space's sampling and rates (`space_settings`)."""
+    cfg = sized(cfg, *field_size(space, width, height, snr))
+    return replace(cfg, average_from=average_from(snr), **space_settings(space))
 
 
 def regulariser_weight(cfg: TrainConfig, p: float) -> float:
@@ -608,6 +631,9 @@ def train(
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
     weighting = exposure_weighting(cfg) and data.ratio is not None  # fixed for the run: decided once
+    average = IterateAverage(model)
+    if state is not None and "average" in state:
+        average.load_state_dict(state["average"])
     last_eval = last_ckpt = seconds
     ckpt_interval, eval_interval, cheapest = cfg.checkpoint_every_s, cfg.eval_every_s, math.inf
     overhead = {"warm_up_s": 0.0, "evaluation_s": 0.0, "evaluations": 0, "checkpoint_s": 0.0, "checkpoints": 0}
@@ -630,6 +656,7 @@ def train(
             ckpt_path,
             {
                 "model": model.state_dict(),
+                **({} if final or average.count == 0 else {"average": average.state_dict()}),
                 "resolution": model.field.resolution,
                 **({} if final else {"optimizer": optimizer.state_dict()}),
                 "generator": generator.get_state(),
@@ -655,7 +682,7 @@ def train(
             # Eagerly: compiling the render loops took 10-25 s in the first evaluation on the
             # `360` preset, where eager scoring costs ~3.5 s more than compiled, and
             # `eval_overhead` allows a run only a few (4 in 600 s on a 12 MP capture).
-            with torch.compiler.set_stance("force_eager"):
+            with torch.compiler.set_stance("force_eager"), average.applied():
                 scores = evaluate(model)
             heldout = {k: float(v) for k, v in (scores if isinstance(scores, dict) else {"psnr": scores}).items()}
             model.train()
@@ -674,6 +701,7 @@ def train(
             if target_res != model.field.resolution:
                 model.field.grow(target_res)
                 optimizer = make_optimizer(cfg, model, row_sparse=world == 1)
+                average = IterateAverage(model)  # the grown tables are new parameters
             if step >= cfg.occupancy_start and step % cfg.occupancy_every == 0:
                 occupied = model.update_occupancy(generator)
             lr_factor = learning_rate_factor(cfg, step, p)
@@ -703,6 +731,8 @@ def train(
             loss_value, mse, samples, stopping = figures
             if math.isfinite(loss_value) and clip_gradients(optimizer.gradients(), cfg.clip_value, cfg.clip_norm):
                 optimizer.step()
+                if cfg.average_from is not None and p >= cfg.average_from:
+                    average.update()
                 totals["loss"] += loss_value
                 totals["mse"] += mse
                 totals["samples"] += samples
@@ -715,6 +745,9 @@ def train(
             if world > 1:
                 seconds = distributed.from_rank0(seconds)
             finished = progress_fraction(cfg, step, seconds) >= 1.0
+            if finished and average.count > 0:  # the mean becomes the model, its occupancy refreshed
+                average.commit()
+                occupied = model.update_occupancy(generator)
             evaluated = None
             if finished or (cfg.eval_every_s > 0 and seconds - last_eval >= eval_interval):
                 evaluated, last_eval = run_evaluation(), seconds

@@ -129,6 +129,39 @@ def test_resume_after_ctrl_c_equals_an_uninterrupted_run(small_scene, tmp_path, 
     assert tuple(rows[0]) == METRIC_COLUMNS
 
 
+def test_an_averaged_run_resumes_to_the_same_mean_and_ends_on_it(small_scene, tmp_path, optimiser):
+    """`average_from` 0.6: the running mean starts at step 24 (after the growth at 20), is in the
+    checkpoint of step 30, and the resumed run ends on the same mean as an uninterrupted one;
+    the final model is that mean, not the last iterate (an unaveraged run differs)."""
+    cfg = replace(SMALL, average_from=0.6)
+    straight = train(small_scene.data, small_scene.space, cfg, tmp_path / "straight")
+    with pytest.raises(KeyboardInterrupt):
+        train(small_scene.data, small_scene.space, cfg, tmp_path / "resumed", progress=interrupt_at(30))
+    middle = torch.load(tmp_path / "resumed" / CHECKPOINT, weights_only=True)
+    assert middle["step"] == 30 and middle["average"]["count"] == 6
+    resumed = train(small_scene.data, small_scene.space, cfg, tmp_path / "resumed")
+    plain = train(small_scene.data, small_scene.space, SMALL, tmp_path / "plain")
+    assert "average" not in torch.load(resumed.checkpoint, weights_only=True)
+    a, b, c = (r.model.state_dict() for r in (straight, resumed, plain))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+    table = "field.colour_encoder.table"
+    assert table in a and not torch.allclose(a[table], c[table], rtol=1e-3, atol=1e-4)
+
+
+def test_noisy_data_are_averaged_and_clean_data_are_not(small_scene):
+    """`for_data` (the stage's configuration) averages below LOW_SNR only; `--set` wins."""
+    from nerf.trainer import AVERAGE_FROM, LOW_SNR, for_data
+
+    space = small_scene.space
+    noisy = for_data(TrainConfig(), space, 64, 48, LOW_SNR / 4)
+    assert noisy.average_from == AVERAGE_FROM and noisy.tv_weight > 0
+    assert for_data(TrainConfig(), space, 64, 48, LOW_SNR * 2).average_from is None
+    assert for_data(TrainConfig(), space, 64, 48, None).average_from is None  # no noise model
+    by_hand = train_stage.TrainOptions(trainer={"average_from": None})
+    assert by_hand.train_config(space, 64, 48, LOW_SNR / 4).average_from is None
+
+
 def interrupt_at(step):
     """A `progress` callback that presses Ctrl-C once the trainer logs `step`."""
 

@@ -48,6 +48,16 @@ def test_train_reasons():
         TrainConfig(), train.TrainOptions(regulariser_weight=0.3)
     )
     assert train.regulariser_reason(TrainConfig(regulariser="none"), train.TrainOptions()).startswith("no weight")
+    assert train.averaging_reason(TrainConfig(), None, 12, {}) == "the last iterate"
+    assert "SNR 20.0 ≥ 12" in train.averaging_reason(TrainConfig(), 20.0, 12, {})
+    assert train.averaging_reason(TrainConfig(), 3.2, 12, {"average_from": None}) == (
+        "the last iterate; average_from set by --set"
+    )
+    averaged = train.averaging_reason(TrainConfig(average_from=0.25), 3.2, 12, {})
+    assert averaged.startswith("the mean of the iterates from 25 % of the run on")
+    assert train.averaging_reason(TrainConfig(average_from=0.5), 20.0, 12, {"average_from": 0.5}).endswith(
+        "average_from set by --set"
+    )
     assert train.holdout_reason(train.TrainOptions(holdout=("a",))) == "named views"
     assert train.holdout_reason(train.TrainOptions(holdout_every=4)) == "every 4th view"
 

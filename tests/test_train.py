@@ -31,7 +31,7 @@ def posed(tmp_path_factory):
 def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     """250 steps on 10 noisy 160×120 views with COLMAP's poses; held-out views 0 and 8 (view 0
     extrapolates: it is the end of the camera path). Steps, not seconds, so that the floor does
-    not move with the machine's load: 20.86 dB here (twice, to 1e-5), ~40 s on 2 cores (the demo
+    not move with the machine's load: 20.45 dB here (2026-12-22), ~40 s on 2 cores (the demo
     preset's 24 views at 240×180 pass 30 dB in 3 minutes, see benchmarks/nerf_speed.py)."""
     opts = train.TrainOptions(steps=250, time_budget=None, eval_every_s=2.0)  # the first early on a fast host too
     m = train.run(posed, opts, progress=True)  # the bar is fed every row (hidden off a TTY)
@@ -39,6 +39,7 @@ def test_short_training_reaches_a_psnr_floor_and_records_its_decisions(posed):
     assert d["exposure_scaling"]["value"] is False and "one shutter speed" in d["exposure_scaling"]["why"]
     assert d["bayer_mask"]["value"] is True and d["saturation_mask"]["value"] is False
     assert d["learning_rate"]["value"] == {"lr_grid": 0.1, "lr_density": 0.1}  # NDC: TrainConfig's rates
+    assert d["averaging"]["value"] is None and "≥ 12, little noise" in d["averaging"]["why"]  # SNR 16.6
     assert d["holdout"]["value"] == ["view_000", "view_008"] and d["heldout_reference"]["value"].startswith("clean")
     assert f["train_views"] == 10 and f["skipped_steps"] == 0 and f["steps"] == 250
     assert f["heldout_psnr"] > 19.5

@@ -26,7 +26,6 @@ import json
 import math
 import sys
 import time
-from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -155,7 +154,7 @@ def train_one(
 ):
     """Train one model; returns (held-out sRGB renders, its metrics rows). `bounds`: ("forward"
     or "360", near, far); `snr` the raw data's signal to noise (None: clean), which sizes the
-    field as `rawtool train` does (`trainer.field_size`)."""
+    field and averages the iterates as `rawtool train` does (`trainer.for_data`)."""
     import torch
 
     from nerf import trainer
@@ -171,8 +170,7 @@ def train_one(
     raw = method == "RawNeRF"
     data = trainer.TrainData(cameras=train_cams, targets=torch.from_numpy(targets[train_idx]))
     cfg = TrainConfig(steps=steps, mode="raw" if raw else "ldr", eval_every_s=10.0, checkpoint_every_s=1e9)
-    cfg = trainer.sized(cfg, *trainer.field_size(space, cams.width, cams.height, snr))
-    cfg = replace(cfg, **trainer.space_settings(space))
+    cfg = trainer.for_data(cfg, space, cams.width, cams.height, snr)
 
     def display(model, i):
         pred = render_view(model, cams, i)

@@ -185,9 +185,10 @@ class TrainOptions(Options):
                 raise RawtoolError(f"--set {key}={self.trainer[key]!r}: expected {kind}, as its default")
 
     def train_config(self, space, width: int, height: int, snr: float | None, noise=None) -> TrainConfig:
-        """The trainer's configuration: these options, the field sized for the space, the image
-        and the data's signal-to-noise ratio, the noise model's (shot, read) in raw mode (the nll
-        loss, the exposure weighting), then the `trainer` settings."""
+        """The trainer's configuration: these options, fitted to the space, the image and the
+        data's signal-to-noise ratio (`trainer.for_data`: the field's size, the averaging), the
+        noise model's (shot, read) in raw mode (the nll loss, the exposure weighting), then the
+        `trainer` settings."""
         from nerf import trainer
 
         shared = {f.name for f in fields(TrainConfig)} & {f.name for f in fields(TrainOptions)}
@@ -195,8 +196,7 @@ class TrainOptions(Options):
         cfg = replace(cfg, time_budget=self.time_budget or None)
         if noise and self.mode == "raw":
             cfg = replace(cfg, noise=tuple(float(v) for v in noise))
-        sized = trainer.sized(cfg, *trainer.field_size(space, width, height, snr))
-        return replace(sized, **{**trainer.space_settings(space), **self.trainer})
+        return replace(trainer.for_data(cfg, space, width, height, snr), **self.trainer)
 
 
 @dataclass
@@ -328,6 +328,21 @@ def field_reason(
             " grids to average the noise (on dark fern +0.85 dB over a 4× coarser colour grid)"
         )
     return f"SNR {snr:.1f}{source}: colour {cap}"
+
+
+def averaging_reason(cfg: TrainConfig, snr: float | None, low_snr: float, settings: dict) -> str:
+    """The `averaging` decision's why (`nerf.trainer.average_from` decides by the SNR)."""
+    if cfg.average_from is not None:
+        why = (
+            f"the mean of the iterates from {100 * cfg.average_from:g} % of the run on: Adam's last steps jitter "
+            "with the noise of the rays each vertex saw last (after 180 s: dark fern +0.2 dB, a dark 360° "
+            "capture +0.7, the dark preset +1.2)"
+        )
+    elif snr is None or snr < low_snr:
+        why = "the last iterate"
+    else:
+        why = f"the last iterate: SNR {snr:.1f} ≥ {low_snr:g}, little noise to average"
+    return why + set_by_hand(("average_from",), settings)
 
 
 def set_by_hand(keys, settings: dict) -> str:
@@ -683,6 +698,7 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
             {k: getattr(cfg, k) for k in trainer.LR_360},
             learning_rate_reason(p.layout, opts.trainer),
         )
+        wr.decide("averaging", cfg.average_from, averaging_reason(cfg, p.snr, trainer.LOW_SNR, opts.trainer))
         weight = trainer.regulariser_weight(cfg, 1.0)
         wr.decide("regulariser", {"kind": cfg.regulariser, "weight": weight}, regulariser_reason(cfg, opts))
         wr.decide("holdout", [p.names[i] for i in p.test], holdout_reason(opts))
