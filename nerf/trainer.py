@@ -148,9 +148,10 @@ LOW_SNR = 12.0
 LOW_SNR_TV = 0.1
 # Noisy data ends on the mean of its iterates from this share of the run on (`nerf.averaging`;
 # the grids grow at 1/6). 180 s, `rawtool eval`: dark LLFF fern (SNR 3.0) 20.81 → 20.99 dB
-# (seed 0; from 0.5 20.90, from 0.17 20.96) and 20.71 → 20.95 (seed 1); a dark one-shutter 360°
-# capture 19.45 → 20.11. The bright `360` preset lost (28.01 → 27.47: the mean of its 256³ grid
-# cost 18 % of the steps, and a field still far from its fit is ahead of its mean).
+# (seed 0; from 0.5 20.90, from 0.17 20.96) and 20.71 → 20.95 (seed 1); the `dark` preset 24.93
+# → 26.11; a dark one-shutter 360° capture 19.45 → 20.11; dark monstree 14.96 → 14.85 (seed-level).
+# The bright `360` preset lost (28.01 → 27.47: the mean of its 256³ grid cost 18 % of the steps,
+# and a field still far from its fit is ahead of its mean).
 AVERAGE_FROM = 0.25
 
 
