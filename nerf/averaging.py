@@ -14,7 +14,7 @@ class IterateAverage:
     """The mean of every parameter of `model` over the `update` calls so far (one copy of them)."""
 
     def __init__(self, model: torch.nn.Module):
-        self.params = [p for p in model.parameters()]
+        self.params = list(model.parameters())
         self.mean: list[torch.Tensor] = []
         self.count = 0
 

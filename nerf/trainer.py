@@ -335,6 +335,12 @@ def exposure_weighting(cfg: TrainConfig) -> bool:
     return cfg.exposure_weighting and cfg.mode == "raw" and len(cfg.noise) == 2 and cfg.loss != "nll"
 
 
+def frames_weighted(cfg: TrainConfig, data: TrainData) -> bool:
+    """Whether a run on `data` weights its frames by their precision: `exposure_weighting`,
+    and several shutter speeds (exposure ratios). Fixed for the run."""
+    return exposure_weighting(cfg) and data.ratio is not None
+
+
 def sample_batch(data: TrainData, n: int, generator, device, shard: tuple[int, int] = (0, 1)):
     """`n` random trainable pixels: rays, targets (n, 3), channel mask (n, 3), exposure; with
     `shard` (rank, world), that rank's n / world of them (every rank draws the same n)."""
@@ -631,7 +637,7 @@ def train(
         log = MetricsLog(out_dir / METRICS, [])
     regulariser = losses.REGULARISERS.get(cfg.regulariser)
     rgb_loss = losses.rgb_loss(cfg.loss if cfg.mode == "raw" else "l2", cfg.epsilon, cfg.power, cfg.noise)
-    weighting = exposure_weighting(cfg) and data.ratio is not None  # fixed for the run: decided once
+    weighting = frames_weighted(cfg, data)  # fixed for the run: decided once
     average = IterateAverage(model)
     if state is not None and "average" in state:
         average.load_state_dict(state["average"])

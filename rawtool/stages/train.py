@@ -665,7 +665,7 @@ def train_rank(scene: Scene, opts: TrainOptions, progress: bool, rank: int, worl
         fastest = float(data.ratio.min()) if data.ratio is not None else 1.0
         wr.decide(
             "exposure_weighting",
-            data.ratio is not None and trainer.exposure_weighting(cfg),
+            trainer.frames_weighted(cfg, data),
             exposure_weighting_reason(cfg, p.multi_exposure, fastest),
         )
         wr.decide("bayer_mask", data.pattern is not None, bayer_mask_reason(opts.mode, p.linear, opts.demosaic))
