@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from nerf.trainer import read_checkpoint
 from rawtool.raw.align import aligned_srgb_psnr
+from rawtool.raw.noise import gaussian_blur
 from rawtool.scene import Scene
 from rawtool.stages.train import TrainOptions
 from rawtool.stages.views import ground_truth, load_views, split
@@ -41,26 +42,11 @@ def resampled(image: np.ndarray, k: float) -> np.ndarray:
     return F.interpolate(small, size=x.shape[2:], mode="bilinear", align_corners=False)[0].permute(1, 2, 0).numpy()
 
 
-def gaussian_blurred(image: np.ndarray, sigma: float) -> np.ndarray:
-    """An H×W×C image convolved with a Gaussian of σ `sigma` pixels (separable, truncated at 3σ,
-    edges replicated); σ = 0 returns the image."""
-    if sigma <= 0:
-        return image
-    r = max(1, math.ceil(3 * sigma))
-    t = torch.arange(-r, r + 1, dtype=torch.float32)
-    kernel = torch.exp(-0.5 * (t / sigma) ** 2)
-    kernel = kernel / kernel.sum()
-    x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)).permute(2, 0, 1)[:, None]
-    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), kernel.view(1, 1, 1, -1))
-    x = F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), kernel.view(1, 1, -1, 1))
-    return x[:, 0].permute(1, 2, 0).numpy()
-
-
 def blur_fit(render: np.ndarray, truth: np.ndarray, raw_to_rgb, sigmas) -> tuple[float, float, float]:
     """(σ, PSNR of the render against the truth blurred by σ, PSNR of that blurred truth
     against the truth) for the σ of `sigmas` that the render matches best (affine-aligned sRGB
     PSNR, as `rawtool eval`)."""
-    blurred = [gaussian_blurred(truth, s) for s in sigmas]
+    blurred = [gaussian_blur(truth, s) for s in sigmas]
     scores = [aligned_srgb_psnr(render, b, raw_to_rgb) for b in blurred]
     best = int(np.argmax(scores))
     return sigmas[best], scores[best], aligned_srgb_psnr(blurred[best], truth, raw_to_rgb)
